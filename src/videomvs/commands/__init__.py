@@ -1,0 +1,1 @@
+"""Sub-commands of the ``videomvs`` CLI: one module each, a dataclass config and ``run(config) -> int``."""
