@@ -1,0 +1,26 @@
+"""Convolution building blocks shared by the encoder and decoder (conv → BatchNorm → ReLU, 'same' padding)."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+import torch.nn.functional as F
+
+
+def conv_bn_relu(in_channels: int, out_channels: int, kernel_size: int, stride: int = 1) -> nn.Sequential:
+    """``Conv2d(bias=False, padding=(k−1)//2) → BatchNorm2d → ReLU``; state-dict keys ``0.weight``, ``1.*``."""
+    return nn.Sequential(
+        nn.Conv2d(in_channels, out_channels, kernel_size, stride=stride, padding=(kernel_size - 1) // 2, bias=False),
+        nn.BatchNorm2d(out_channels),
+        nn.ReLU(inplace=True),
+    )
+
+
+def depth_head(in_channels: int) -> nn.Sequential:
+    """3×3 convolution to one channel (with bias) followed by a sigmoid; key ``0.weight``/``0.bias``."""
+    return nn.Sequential(nn.Conv2d(in_channels, 1, 3, padding=1), nn.Sigmoid())
+
+
+def upsample2x(x: torch.Tensor) -> torch.Tensor:
+    """Bilinear ×2 up-sampling with ``align_corners=True`` (as the official decoder)."""
+    return F.interpolate(x, scale_factor=2, mode="bilinear", align_corners=True)

@@ -1,0 +1,294 @@
+"""DeepVideoMVS pair network and fusion network.
+
+Both share: MnasNet-1.0 features → FPN (32 channels) → plane-sweep dot-product cost volume at 1/2 resolution
+from the measurement frames → U-Net encoder with FPN skips → decoder with sigmoid inverse-depth heads at 1/16 … 1/2
+and a refinement block at full resolution. The fusion network adds a layer-normalised ConvLSTM at the 1/32
+bottleneck whose hidden state is warped into the current view with a depth map made by projecting the previous
+prediction (z-buffered) into the current camera. Geometry conventions: ``docs/conventions.md``.
+
+The forward passes are split into stages (:meth:`PairNet.features`, :meth:`PairNet.cost_volume`,
+:meth:`PairNet.encode`, :meth:`FusionNet.fuse`, :meth:`PairNet.decode`) so that an online predictor can cache each
+keyframe's features and a benchmark can time each stage; :meth:`PairNet.forward` / :meth:`FusionNet.forward` run
+them all.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from typing import Literal, Sequence
+
+import torch
+from torch import nn
+
+from videomvs import geometry
+from videomvs.models.convlstm import LayerNormConvLSTMCell
+from videomvs.models.decoder import CostVolumeDecoder, DepthOutput
+from videomvs.models.encoder import CostVolumeEncoder
+from videomvs.models.fpn import FeaturePyramid
+from videomvs.models.mnasnet import MnasNetFeatures
+
+Features = tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]
+
+
+@dataclass
+class ArchConfig:
+    """Architecture arguments; the defaults are the paper's. Stored in every weights file's metadata."""
+
+    n_planes: int = 64
+    """Number of depth planes of the cost volume."""
+    min_depth: float = 0.25
+    """Nearest plane and lower bound of the predicted depth, metres."""
+    max_depth: float = 20.0
+    """Farthest plane and upper bound of the predicted depth, metres."""
+    fpn_channels: int = 32
+    """Channels of the feature pyramid outputs."""
+    hyper_channels: int = 32
+    """Encoder/decoder width h: levels have h, 2h, 4h, 8h channels, the bottleneck and ConvLSTM 16h."""
+    official_grid: bool = True
+    """Reproduce the official cost-volume grid normalisation quirk ((x − W/2)/(W/2) sampled with
+    align_corners=True). Keep True for the official weights and the project's own."""
+    zbuffer_keep: Literal["farthest", "nearest"] = "farthest"
+    """Collision rule of the depth-hypothesis z-buffer (fusion only): the official code keeps the farthest point."""
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "ArchConfig":
+        known = {f for f in cls.__dataclass_fields__}
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"unknown architecture arguments {sorted(unknown)}")
+        return cls(**d)
+
+
+@dataclass
+class FusionState:
+    """Recurrent state carried between keyframes by the fusion network.
+
+    ``hidden``/``cell``: (B, 16h, H/32, W/32) ConvLSTM state after the previous keyframe.
+    ``depth_b1hw``: (B, 1, H, W) previous full-resolution prediction (metres); ``world_T_cam``: (B, 4, 4) its pose.
+    A caller may build one from outside (e.g. from recorded reference states).
+    """
+
+    hidden: torch.Tensor
+    cell: torch.Tensor
+    depth_b1hw: torch.Tensor
+    world_T_cam: torch.Tensor
+
+
+@dataclass
+class NetworkOutput:
+    """What a forward pass returns. ``depth`` is the full-resolution prediction (B, 1, H, W) in metres."""
+
+    depth: DepthOutput
+    state: FusionState | None = None
+    extras: dict[str, torch.Tensor] = field(default_factory=dict)
+    """Intermediates for inspection: ``cost_volume``, ``bottleneck``, ``warp_depth_half``, ``warp_depth``,
+    ``hidden_warped`` (fusion)."""
+
+
+def _as_list(x: Sequence[torch.Tensor] | torch.Tensor) -> list[torch.Tensor]:
+    if isinstance(x, torch.Tensor):
+        if x.dim() < 2:
+            raise ValueError("expected a (B, M, ...) tensor or a list of M tensors")
+        return list(x.unbind(1))
+    return list(x)
+
+
+class PairNet(nn.Module):
+    """DeepVideoMVS pair network (cost volume + encoder–decoder, no recurrence).
+
+    Args: the fields of :class:`ArchConfig` (keyword arguments), defaults as the paper.
+    """
+
+    network_name = "pair"
+
+    def __init__(self, **arch: object) -> None:
+        super().__init__()
+        self.arch = ArchConfig(**arch)  # type: ignore[arg-type]
+        a = self.arch
+        self.feature_extractor = MnasNetFeatures()
+        self.feature_pyramid = FeaturePyramid(MnasNetFeatures.out_channels, a.fpn_channels)
+        self.encoder = CostVolumeEncoder(a.n_planes, a.fpn_channels, a.hyper_channels)
+        self.decoder = CostVolumeDecoder(a.hyper_channels, a.min_depth, a.max_depth)
+
+    # ---- stages -------------------------------------------------------------------------------------------
+    def features(self, image_b3hw: torch.Tensor) -> Features:
+        """FPN features (1/2, 1/4, 1/8, 1/16) of a normalised image (B, 3, H, W), H and W divisible by 32."""
+        if image_b3hw.dim() != 4 or image_b3hw.shape[1] != 3:
+            raise ValueError(f"image must be (B, 3, H, W), got {tuple(image_b3hw.shape)}")
+        if image_b3hw.shape[-1] % 32 or image_b3hw.shape[-2] % 32:
+            raise ValueError(f"image height and width must be multiples of 32, got {tuple(image_b3hw.shape[-2:])}")
+        return self.feature_pyramid(self.feature_extractor(image_b3hw))
+
+    def depth_planes(self, like: torch.Tensor) -> torch.Tensor:
+        """(D,) plane depths in ``like``'s dtype and device."""
+        a = self.arch
+        return geometry.depth_planes(a.n_planes, a.min_depth, a.max_depth, dtype=like.dtype, device=like.device)
+
+    def cost_volume(
+        self,
+        ref_half: torch.Tensor,
+        src_halves: Sequence[torch.Tensor],
+        world_T_ref: torch.Tensor,
+        world_T_srcs: Sequence[torch.Tensor],
+        K_full_b33: torch.Tensor,
+    ) -> torch.Tensor:
+        """Cost volume (B, D, H/2, W/2) from half-resolution features; ``K_full_b33`` is at full resolution."""
+        K_half = K_full_b33.clone()
+        K_half[:, 0:2, :] = K_half[:, 0:2, :] / 2.0
+        return geometry.cost_volume(
+            ref_half, list(src_halves), world_T_ref, list(world_T_srcs), K_half, self.depth_planes(ref_half),
+            official_grid=self.arch.official_grid,
+        )
+
+    def encode(self, features: Features, cost_volume_bdhw: torch.Tensor) -> tuple[list[torch.Tensor], torch.Tensor]:
+        """Encoder skips and the (B, 16h, H/32, W/32) bottleneck."""
+        return self.encoder(features, cost_volume_bdhw)
+
+    def decode(self, image_b3hw: torch.Tensor, skips: list[torch.Tensor], bottom: torch.Tensor) -> DepthOutput:
+        """Depth at all scales from the skips and the bottleneck (or hidden state)."""
+        return self.decoder(image_b3hw, skips, bottom)
+
+    # ---- full pass ----------------------------------------------------------------------------------------
+    def forward(
+        self,
+        ref_image_b3hw: torch.Tensor,
+        src_images: Sequence[torch.Tensor] | torch.Tensor,
+        world_T_ref: torch.Tensor,
+        world_T_srcs: Sequence[torch.Tensor] | torch.Tensor,
+        K_b33: torch.Tensor,
+        state: FusionState | None = None,
+    ) -> NetworkOutput:
+        """Predict the reference view's depth.
+
+        Args:
+            ref_image_b3hw: (B, 3, H, W) normalised reference image.
+            src_images: M measurement images, a list of (B, 3, H, W) or a (B, M, 3, H, W) tensor.
+            world_T_ref: (B, 4, 4) camera-to-world pose of the reference; world_T_srcs: M poses (list or (B, M, 4, 4)).
+            K_b33: (B, 3, 3) intrinsics at the image resolution.
+            state: ignored by the pair network (accepted for a uniform API).
+        Returns:
+            :class:`NetworkOutput` with ``depth`` at all scales.
+        """
+        src_list = _as_list(src_images)
+        pose_list = _as_list(world_T_srcs)
+        ref_features = self.features(ref_image_b3hw)
+        src_halves = [self.features(img)[0] for img in src_list]
+        cost = self.cost_volume(ref_features[0], src_halves, world_T_ref, pose_list, K_b33)
+        skips, bottom = self.encode(ref_features, cost)
+        depth = self.decode(ref_image_b3hw, skips, bottom)
+        return NetworkOutput(depth=depth, extras={"cost_volume": cost, "bottleneck": bottom})
+
+
+class FusionNet(PairNet):
+    """DeepVideoMVS fusion network: :class:`PairNet` plus the ConvLSTM at the bottleneck.
+
+    Args: the fields of :class:`ArchConfig` (keyword arguments), defaults as the paper.
+    """
+
+    network_name = "fusion"
+
+    def __init__(self, **arch: object) -> None:
+        super().__init__(**arch)
+        c = 16 * self.arch.hyper_channels
+        self.cell = LayerNormConvLSTMCell(c, c, 3)
+
+    def depth_hypothesis(
+        self, state: FusionState, world_T_cur: torch.Tensor, K_full_b33: torch.Tensor, image_hw: tuple[int, int]
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Previous prediction projected (z-buffered) into the current camera at 1/2, then 1/16 nearest → 1/32.
+
+        Returns:
+            ``(warp_depth_half (B, 1, H/2, W/2), warp_depth (B, 1, H/32, W/32))``.
+        """
+        height, width = image_hw
+        K_half = K_full_b33.clone()
+        K_half[:, 0:2, :] = K_half[:, 0:2, :] / 2.0
+        cur_T_prev = torch.bmm(torch.inverse(world_T_cur), state.world_T_cam)
+        half = geometry.project_depth_zbuffer(
+            state.depth_b1hw, K_full_b33, K_half, cur_T_prev, height // 2, width // 2, keep=self.arch.zbuffer_keep
+        )
+        return half, geometry.downsample_nearest(half, 16)
+
+    def warp_hidden(
+        self, hidden: torch.Tensor, warp_depth: torch.Tensor, world_T_prev: torch.Tensor, world_T_cur: torch.Tensor,
+        K_full_b33: torch.Tensor,
+    ) -> torch.Tensor:
+        """Warp the previous hidden state into the current view with the 1/32 depth hypothesis (zero where ≤ 0.01)."""
+        K_lstm = K_full_b33.clone()
+        K_lstm[:, 0:2, :] = K_lstm[:, 0:2, :] / 32.0
+        prev_T_cur = torch.bmm(torch.inverse(world_T_prev), world_T_cur)
+        return geometry.inverse_warp(hidden, warp_depth, prev_T_cur, K_lstm, min_depth=0.01)
+
+    def fuse(
+        self,
+        bottom: torch.Tensor,
+        state: FusionState | None,
+        world_T_cur: torch.Tensor,
+        K_full_b33: torch.Tensor,
+        image_hw: tuple[int, int],
+        depth_hypothesis: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
+        """One ConvLSTM step: warp the previous hidden state into the current view and update the cell.
+
+        Args:
+            bottom: (B, 16h, H/32, W/32) encoder bottleneck.
+            state: previous state, or None at the first keyframe / after a reset (zero state, no warp).
+            world_T_cur: (B, 4, 4) current pose; K_full_b33: (B, 3, 3) full-resolution intrinsics.
+            depth_hypothesis: optional (B, 1, H/32, W/32) depth used for the warp instead of the projected previous
+                prediction (training warps with ground truth).
+        Returns:
+            (hidden, cell, intermediates)
+        """
+        extras: dict[str, torch.Tensor] = {}
+        if state is None:
+            hidden, cell = self.cell.initial_state(bottom)
+        else:
+            if depth_hypothesis is None:
+                half, depth_hypothesis = self.depth_hypothesis(state, world_T_cur, K_full_b33, image_hw)
+                extras["warp_depth_half"] = half
+            extras["warp_depth"] = depth_hypothesis
+            hidden = self.warp_hidden(state.hidden, depth_hypothesis, state.world_T_cam, world_T_cur, K_full_b33)
+            extras["hidden_warped"] = hidden
+            cell = state.cell
+        hidden, cell = self.cell(bottom, hidden, cell)
+        return hidden, cell, extras
+
+    def forward(
+        self,
+        ref_image_b3hw: torch.Tensor,
+        src_images: Sequence[torch.Tensor] | torch.Tensor,
+        world_T_ref: torch.Tensor,
+        world_T_srcs: Sequence[torch.Tensor] | torch.Tensor,
+        K_b33: torch.Tensor,
+        state: FusionState | None = None,
+        depth_hypothesis: torch.Tensor | None = None,
+    ) -> NetworkOutput:
+        """As :meth:`PairNet.forward`, plus the recurrent ``state`` (None = start of a sequence).
+
+        Returns:
+            :class:`NetworkOutput` whose ``state`` feeds the next keyframe.
+        """
+        src_list = _as_list(src_images)
+        pose_list = _as_list(world_T_srcs)
+        ref_features = self.features(ref_image_b3hw)
+        src_halves = [self.features(img)[0] for img in src_list]
+        cost = self.cost_volume(ref_features[0], src_halves, world_T_ref, pose_list, K_b33)
+        skips, bottom = self.encode(ref_features, cost)
+        image_hw = (ref_image_b3hw.shape[-2], ref_image_b3hw.shape[-1])
+        hidden, cell, extras = self.fuse(bottom, state, world_T_ref, K_b33, image_hw, depth_hypothesis)
+        depth = self.decode(ref_image_b3hw, skips, hidden)
+        new_state = FusionState(hidden=hidden, cell=cell, depth_b1hw=depth.depth_full, world_T_cam=world_T_ref)
+        extras.update({"cost_volume": cost, "bottleneck": bottom})
+        return NetworkOutput(depth=depth, state=new_state, extras=extras)
+
+
+def build_network(network: str, **arch: object) -> PairNet:
+    """``"pair"`` → :class:`PairNet`, ``"fusion"`` → :class:`FusionNet`."""
+    if network == "pair":
+        return PairNet(**arch)
+    if network == "fusion":
+        return FusionNet(**arch)
+    raise ValueError(f"unknown network {network!r} (expected 'pair' or 'fusion')")
