@@ -1,0 +1,453 @@
+"""Reading and validating a posed RGB(-D) scene folder in the official DeepVideoMVS test layout.
+
+Layout (see ``docs/scenes.md``)::
+
+    SCENE/
+      images/*.png|jpg|jpeg   colour images; frame order = sorted file names
+      depth/*.png             optional, uint16 millimetres, same stems as the images
+      poses.txt               one row-major 4×4 camera-to-world pose (world_T_cam) per line
+      K.txt                   3×3 pinhole intrinsics of the (undistorted) images
+
+Everything is validated up front by :func:`load_scene`; every problem raises :class:`videomvs.errors.SceneError`
+whose message names the offending file (and line, for ``poses.txt``). Frames, axes and units follow
+``docs/conventions.md``.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from videomvs.errors import SceneError
+
+IMAGE_SUFFIXES: tuple[str, ...] = (".png", ".jpg", ".jpeg")
+"""Accepted colour-image file suffixes (case-insensitive)."""
+
+DEPTH_SUFFIX = ".png"
+"""Depth maps are 16-bit PNGs in millimetres."""
+
+ORTHONORMAL_TOL = 1e-3
+"""Largest accepted ``max |RᵀR − I|`` of a pose rotation (HoloLens poses are orthonormal to ~1e-5 only)."""
+
+LAST_ROW_TOL = 1e-6
+"""Largest accepted deviation of a pose's last row from ``0 0 0 1``."""
+
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+_PNG_IEND = b"IEND\xaeB`\x82"
+_JPEG_SOI = b"\xff\xd8"
+_JPEG_EOI = b"\xff\xd9"
+
+
+@dataclass(frozen=True, eq=False)
+class Scene:
+    """A validated scene folder.
+
+    Attributes:
+        root: the scene folder.
+        names: image file names (e.g. ``"00003.png"``), sorted; frame ``i`` is ``names[i]``.
+        image_paths: ``root / "images" / names[i]``.
+        depth_paths: the matching depth PNGs, or ``None`` when the scene has no ``depth/`` folder.
+        world_T_cam: ``(N, 4, 4)`` float64 camera-to-world poses; a pose with any NaN/inf entry means
+            tracking was lost for that frame.
+        K: ``(3, 3)`` float64 intrinsics for the images' own resolution.
+        image_size: ``(width, height)`` of every image, in pixels.
+    """
+
+    root: Path
+    names: list[str]
+    image_paths: list[Path]
+    depth_paths: list[Path] | None
+    world_T_cam: np.ndarray
+    K: np.ndarray
+    image_size: tuple[int, int]
+
+    def __len__(self) -> int:
+        return len(self.names)
+
+    @property
+    def has_depth(self) -> bool:
+        """Whether the scene has ground-truth depth for every frame."""
+        return self.depth_paths is not None
+
+    def pose_valid(self, i: int) -> bool:
+        """Whether frame ``i`` has a finite pose (``False`` means tracking was lost)."""
+        return bool(np.isfinite(self.world_T_cam[i]).all())
+
+    def index_of(self, name: str) -> int:
+        """The frame index of image file ``name``; raises :class:`SceneError` if the scene has no such image."""
+        try:
+            return self.names.index(name)
+        except ValueError:
+            raise SceneError(f"{self.root / 'images'}: no image named {name!r}") from None
+
+    def image(self, i: int) -> np.ndarray:
+        """Frame ``i`` as an H×W×3 uint8 RGB image (see :func:`read_image_rgb`)."""
+        return read_image_rgb(self.image_paths[i])
+
+    def depth(self, i: int) -> np.ndarray:
+        """Ground-truth depth of frame ``i`` as H×W float32 metres (0 = no value); needs a ``depth/`` folder."""
+        if self.depth_paths is None:
+            raise SceneError(f"{self.root}: the scene has no depth/ folder")
+        return read_depth_m(self.depth_paths[i])
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# single files
+
+
+def _read_bytes(path: Path, what: str) -> bytes:
+    try:
+        return path.read_bytes()
+    except FileNotFoundError:
+        raise SceneError(f"{path}: {what} file does not exist") from None
+    except IsADirectoryError:
+        raise SceneError(f"{path}: expected a {what} file, found a folder") from None
+    except OSError as exc:
+        raise SceneError(f"{path}: cannot read {what} file ({exc.strerror or exc})") from None
+
+
+def _check_complete(path: Path, data: bytes) -> None:
+    """Raise SceneError if a PNG/JPEG file is empty or visibly truncated (decoders may return partial images)."""
+    if len(data) == 0:
+        raise SceneError(f"{path}: the file is empty")
+    if data.startswith(_PNG_SIGNATURE):
+        if _PNG_IEND not in data[-64:]:
+            raise SceneError(f"{path}: truncated PNG (no IEND chunk at the end of the file)")
+    elif data.startswith(_JPEG_SOI):
+        if _JPEG_EOI not in data[-64:]:
+            raise SceneError(f"{path}: truncated JPEG (no end-of-image marker at the end of the file)")
+
+
+def _decode(path: Path, data: bytes, flags: int) -> np.ndarray:
+    import cv2
+
+    _check_complete(path, data)
+    image = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), flags)
+    if image is None or image.size == 0:
+        raise SceneError(f"{path}: not a readable image (corrupt or unsupported format)")
+    return image
+
+
+def read_image_rgb(path: str | os.PathLike) -> np.ndarray:
+    """Read a colour image as RGB.
+
+    Args:
+        path: a PNG or JPEG file (grey images are expanded to three channels, as ``cv2.IMREAD_COLOR`` does).
+
+    Returns:
+        ``(H, W, 3)`` uint8 RGB array.
+
+    Raises:
+        SceneError: naming the file, if it is missing, empty, truncated or not decodable.
+    """
+    import cv2
+
+    path = Path(path)
+    bgr = _decode(path, _read_bytes(path, "image"), cv2.IMREAD_COLOR)
+    if bgr.ndim != 3 or bgr.shape[2] != 3 or bgr.dtype != np.uint8:
+        raise SceneError(f"{path}: expected an 8-bit colour image, got shape {bgr.shape} dtype {bgr.dtype}")
+    return np.ascontiguousarray(bgr[..., ::-1])
+
+
+def read_depth_u16(path: str | os.PathLike) -> np.ndarray:
+    """Read a depth PNG without conversion.
+
+    Returns:
+        ``(H, W)`` uint16 millimetres.
+
+    Raises:
+        SceneError: naming the file, if it is missing, truncated, not decodable, or not single-channel uint16.
+    """
+    import cv2
+
+    path = Path(path)
+    depth = _decode(path, _read_bytes(path, "depth"), cv2.IMREAD_UNCHANGED)
+    if depth.dtype != np.uint16:
+        raise SceneError(f"{path}: depth must be a uint16 PNG in millimetres, found dtype {depth.dtype}")
+    if depth.ndim != 2:
+        raise SceneError(f"{path}: depth must have a single channel, found shape {depth.shape}")
+    return depth
+
+
+def read_depth_m(path: str | os.PathLike) -> np.ndarray:
+    """Read a depth PNG (uint16 millimetres) as metres.
+
+    Returns:
+        ``(H, W)`` float32 depth in metres (camera z); 0 means no measurement.
+
+    Raises:
+        SceneError: as :func:`read_depth_u16`.
+    """
+    return read_depth_u16(path).astype(np.float32) / np.float32(1000.0)
+
+
+def _image_size_from_header(data: bytes) -> tuple[int, int] | None:
+    """(width, height) from a PNG IHDR chunk, or None if the file is not a PNG."""
+    if data.startswith(_PNG_SIGNATURE) and len(data) >= 24 and data[12:16] == b"IHDR":
+        return int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")
+    return None
+
+
+def read_poses(path: str | os.PathLike) -> np.ndarray:
+    """Read and validate ``poses.txt``.
+
+    Each non-blank line holds 16 whitespace-separated numbers, a row-major 4×4 camera-to-world pose. A line
+    containing any ``nan``/``inf`` marks a frame whose tracking was lost and is accepted as is; a finite line
+    must have the last row ``0 0 0 1`` and an orthonormal rotation with positive determinant.
+
+    Args:
+        path: the ``poses.txt`` file.
+
+    Returns:
+        ``(N, 4, 4)`` float64 ``world_T_cam``.
+
+    Raises:
+        SceneError: naming the file and the 1-based line number of the first bad line.
+    """
+    path = Path(path)
+    raw = _read_bytes(path, "poses")
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError:
+        raise SceneError(f"{path}: not a text file") from None
+    poses: list[np.ndarray] = []
+    for line_no, line in enumerate(text.splitlines(), start=1):
+        tokens = line.split()
+        if not tokens:
+            continue
+        if len(tokens) != 16:
+            raise SceneError(
+                f"{path} line {line_no}: expected 16 numbers (a row-major 4×4 pose), found {len(tokens)}"
+            )
+        try:
+            values = [float(tok) for tok in tokens]
+        except ValueError:
+            bad = next(tok for tok in tokens if not _is_float(tok))
+            raise SceneError(f"{path} line {line_no}: {bad!r} is not a number") from None
+        pose = np.asarray(values, dtype=np.float64).reshape(4, 4)
+        if np.isfinite(pose).all():
+            _check_rigid(pose, f"{path} line {line_no}")
+        poses.append(pose)
+    if not poses:
+        raise SceneError(f"{path}: contains no poses")
+    return np.stack(poses)
+
+
+def _is_float(token: str) -> bool:
+    try:
+        float(token)
+    except ValueError:
+        return False
+    return True
+
+
+def _check_rigid(pose_44: np.ndarray, where: str) -> None:
+    last = pose_44[3]
+    if np.abs(last - np.array([0.0, 0.0, 0.0, 1.0])).max() > LAST_ROW_TOL:
+        raise SceneError(f"{where}: the last row of the pose must be 0 0 0 1, found {' '.join(f'{v:g}' for v in last)}")
+    R = pose_44[:3, :3]
+    err = float(np.abs(R.T @ R - np.eye(3)).max())
+    if err > ORTHONORMAL_TOL:
+        raise SceneError(
+            f"{where}: the rotation is not orthonormal (max |RᵀR − I| = {err:.3g} > {ORTHONORMAL_TOL:g})"
+        )
+    det = float(np.linalg.det(R))
+    if det <= 0:
+        raise SceneError(f"{where}: the rotation has determinant {det:.3g} (a reflection); expected +1")
+
+
+def read_intrinsics(path: str | os.PathLike, image_size: tuple[int, int] | None = None) -> np.ndarray:
+    """Read and validate ``K.txt``.
+
+    Args:
+        path: a text file with a 3×3 matrix ``[[fx, 0, cx], [0, fy, cy], [0, 0, 1]]``.
+        image_size: ``(width, height)``; if given, the principal point must lie inside the image
+            (``-0.5 ≤ cx ≤ W − 0.5``, same for cy: pixel centres are at integer coordinates).
+
+    Returns:
+        ``(3, 3)`` float64 K.
+
+    Raises:
+        SceneError: naming the file, for a wrong shape, non-numbers, non-finite values, non-positive focal
+            lengths, a last row other than ``0 0 1``, non-zero skew, or a principal point outside the image.
+    """
+    path = Path(path)
+    text = _read_bytes(path, "intrinsics").decode("utf-8", errors="replace")
+    rows = [line.split() for line in text.splitlines() if line.split()]
+    try:
+        values = [[float(tok) for tok in row] for row in rows]
+    except ValueError:
+        raise SceneError(f"{path}: expected a 3×3 matrix of numbers, found non-numeric text") from None
+    if len(values) == 1 and len(values[0]) == 9:  # a single flattened line is accepted too
+        values = [values[0][0:3], values[0][3:6], values[0][6:9]]
+    if len(values) != 3 or any(len(row) != 3 for row in values):
+        counts = "/".join(str(len(r)) for r in values) or "no"
+        raise SceneError(f"{path}: expected a 3×3 matrix (3 lines of 3 numbers), found {len(values)} line(s) with {counts} numbers")
+    K = np.asarray(values, dtype=np.float64)
+    if not np.isfinite(K).all():
+        raise SceneError(f"{path}: K contains NaN or inf")
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    if fx <= 0 or fy <= 0:
+        raise SceneError(f"{path}: focal lengths must be positive, found fx={fx:g} fy={fy:g}")
+    if np.abs(K[2] - np.array([0.0, 0.0, 1.0])).max() > 1e-9:
+        raise SceneError(f"{path}: the last row of K must be 0 0 1, found {' '.join(f'{v:g}' for v in K[2])}")
+    if abs(K[0, 1]) > 1e-9 * fx or abs(K[1, 0]) > 1e-9 * fy:
+        raise SceneError(f"{path}: K must have zero skew (K[0,1] = K[1,0] = 0), found {K[0, 1]:g}, {K[1, 0]:g}")
+    if image_size is not None:
+        width, height = image_size
+        if not (-0.5 <= cx <= width - 0.5 and -0.5 <= cy <= height - 0.5):
+            raise SceneError(
+                f"{path}: principal point (cx={cx:g}, cy={cy:g}) lies outside the {width}×{height} image"
+            )
+    return K
+
+
+# ----------------------------------------------------------------------------------------------------------------
+# the whole scene
+
+
+def _list_images(images_dir: Path) -> list[Path]:
+    files = [
+        p
+        for p in images_dir.iterdir()
+        if not p.name.startswith(".") and p.suffix.lower() in IMAGE_SUFFIXES and p.is_file()
+    ]
+    return sorted(files, key=lambda p: p.name)
+
+
+def _name_list(names: Sequence[str], limit: int = 5) -> str:
+    shown = ", ".join(names[:limit])
+    return shown + (f" and {len(names) - limit} more" if len(names) > limit else "")
+
+
+def load_scene(
+    path: str | os.PathLike,
+    *,
+    require_depth: bool = False,
+    check_files: bool = True,
+    max_frames: int | None = None,
+) -> Scene:
+    """Load and validate a scene folder.
+
+    Args:
+        path: the scene folder (``images/``, optional ``depth/``, ``poses.txt``, ``K.txt``).
+        require_depth: fail if the scene has no ``depth/`` folder.
+        check_files: decode every image and depth file of the (first ``max_frames``) frames up front, checking
+            that none is truncated or corrupt, that all images share one size, and that every depth map is
+            uint16 of its image's size. Without it only the first image is decoded (for the image size).
+        max_frames: keep only the first ``max_frames`` frames (the whole scene is still checked for consistent
+            counts and poses).
+
+    Returns:
+        The validated :class:`Scene`.
+
+    Raises:
+        SceneError: with a message naming the offending file (and line), for any defect listed in
+            ``docs/scenes.md``.
+        ValueError: if ``max_frames`` is not positive.
+    """
+    if max_frames is not None and max_frames < 1:
+        raise ValueError(f"max_frames must be a positive integer, got {max_frames}")
+    root = Path(path)
+    if not root.exists():
+        raise SceneError(f"{root}: scene folder does not exist")
+    if not root.is_dir():
+        raise SceneError(f"{root}: expected a scene folder, found a file")
+    images_dir = root / "images"
+    if not images_dir.is_dir():
+        raise SceneError(f"{images_dir}: missing images/ folder (expected images/*.png, *.jpg or *.jpeg)")
+    image_paths = _list_images(images_dir)
+    if not image_paths:
+        raise SceneError(f"{images_dir}: no images (*.png, *.jpg, *.jpeg) found")
+    stems: dict[str, str] = {}
+    for p in image_paths:
+        if p.stem in stems:
+            raise SceneError(f"{images_dir}: two images share the name {p.stem!r} ({stems[p.stem]} and {p.name})")
+        stems[p.stem] = p.name
+
+    poses_path = root / "poses.txt"
+    if not poses_path.is_file():
+        raise SceneError(f"{poses_path}: missing poses.txt (one row-major 4×4 camera-to-world pose per line)")
+    world_T_cam = read_poses(poses_path)
+    if len(world_T_cam) != len(image_paths):
+        raise SceneError(
+            f"{poses_path}: has {len(world_T_cam)} poses but {images_dir} has {len(image_paths)} images "
+            "(expected one pose per image, in sorted file-name order)"
+        )
+
+    K_path = root / "K.txt"
+    if not K_path.is_file():
+        raise SceneError(f"{K_path}: missing K.txt (3×3 intrinsics)")
+
+    depth_dir = root / "depth"
+    depth_paths: list[Path] | None = None
+    if depth_dir.is_dir():
+        by_stem = {
+            p.stem: p for p in depth_dir.iterdir() if p.suffix.lower() == DEPTH_SUFFIX and not p.name.startswith(".")
+        }
+        missing = [p.name for p in image_paths if p.stem not in by_stem]
+        if missing:
+            raise SceneError(
+                f"{depth_dir}: no depth map for {len(missing)} of {len(image_paths)} images: {_name_list(missing)} "
+                "(expected depth/<image stem>.png)"
+            )
+        depth_paths = [by_stem[p.stem] for p in image_paths]
+    elif require_depth:
+        raise SceneError(f"{depth_dir}: missing depth/ folder (ground-truth depth is required here)")
+
+    if max_frames is not None:
+        image_paths = image_paths[:max_frames]
+        world_T_cam = world_T_cam[:max_frames]
+        if depth_paths is not None:
+            depth_paths = depth_paths[:max_frames]
+
+    first = image_paths[0]
+    first_rgb = read_image_rgb(first)
+    image_size = (int(first_rgb.shape[1]), int(first_rgb.shape[0]))
+    K = read_intrinsics(K_path, image_size)
+
+    if check_files:
+        _check_all_files(image_paths, depth_paths, image_size)
+    elif depth_paths is not None:
+        data = _read_bytes(depth_paths[0], "depth")
+        size = _image_size_from_header(data)
+        if size is not None and size != image_size:
+            raise SceneError(
+                f"{depth_paths[0]}: depth is {size[0]}×{size[1]} but its image {first.name} is "
+                f"{image_size[0]}×{image_size[1]}"
+            )
+
+    return Scene(
+        root=root,
+        names=[p.name for p in image_paths],
+        image_paths=image_paths,
+        depth_paths=depth_paths,
+        world_T_cam=np.ascontiguousarray(world_T_cam, dtype=np.float64),
+        K=K,
+        image_size=image_size,
+    )
+
+
+def _check_all_files(image_paths: list[Path], depth_paths: list[Path] | None, image_size: tuple[int, int]) -> None:
+    from tqdm import tqdm
+
+    width, height = image_size
+    for i in tqdm(range(len(image_paths)), desc="checking scene files", unit="frame", disable=None, leave=False):
+        rgb = read_image_rgb(image_paths[i])
+        if rgb.shape[:2] != (height, width):
+            raise SceneError(
+                f"{image_paths[i]}: image is {rgb.shape[1]}×{rgb.shape[0]} but {image_paths[0].name} is "
+                f"{width}×{height} (all images must have one size)"
+            )
+        if depth_paths is not None:
+            depth = read_depth_u16(depth_paths[i])
+            if depth.shape != (height, width):
+                raise SceneError(
+                    f"{depth_paths[i]}: depth is {depth.shape[1]}×{depth.shape[0]} but its image "
+                    f"{image_paths[i].name} is {width}×{height}"
+                )
+
