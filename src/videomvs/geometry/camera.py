@@ -90,6 +90,11 @@ def transform_points(dst_T_src: torch.Tensor, points_src: torch.Tensor) -> torch
         points_src: (B, N, 3) or (B, H, W, 3) points in the source frame.
     Returns:
         Points in the destination frame, same shape as ``points_src``.
+
+    Note:
+        As in kornia (and so in the official implementation) the result is divided by ``w + 1e-8`` with w = 1:
+        exact in float32, but a relative scale of 1 − 1e-8 in float64. It is kept so that float64 runs match the
+        official float64 reference.
     """
     check_shape(points_src, "points_src", ["*", 3])
     check_same(points_src, (dst_T_src, "dst_T_src"))
