@@ -1,0 +1,65 @@
+"""``videomvs keyframes SCENE --measurement-frames N --out FILE``: an official-format keyframe index file."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated
+
+import tyro
+
+
+@dataclass
+class KeyframesConfig:
+    """Simulate the official online keyframe buffer over a scene and write its keyframe index file.
+
+    Each line is a reference (keyframe) image name followed by its measurement frame names; a loss of
+    tracking writes a line "TRACKING LOST". The format is that of the official indices/ files.
+    """
+
+    scene: tyro.conf.Positional[Annotated[Path, tyro.conf.arg(metavar="SCENE")]]
+    """Scene folder (images/, poses.txt, K.txt; depth/ optional)."""
+    out: Annotated[Path, tyro.conf.arg(metavar="FILE")]
+    """Output index file (written atomically)."""
+    measurement_frames: Annotated[int, tyro.conf.arg(metavar="N")] = 2
+    """Measurement frames per keyframe (the official files use 1, 2 or 3)."""
+    buffer_size: int = 30
+    """Keyframes kept in the buffer."""
+    keyframe_pose_distance: float = 0.1
+    """Minimum pose distance to the newest keyframe for a new keyframe."""
+    optimal_t: float = 0.15
+    """Ideal baseline in metres between reference and measurement frames."""
+    optimal_r: float = 0.0
+    """Ideal rotation measure between reference and measurement frames."""
+    check_files: bool = True
+    """Decode every image and depth file up front (catches truncated or corrupt files)."""
+
+
+def run(cfg: KeyframesConfig) -> int:
+    from videomvs.data.scene import load_scene
+    from videomvs.errors import ConfigError
+    from videomvs.io_utils import write_text_atomic
+    from videomvs.keyframes import TRACKING_LOST_LINE, keyframe_lines
+
+    if cfg.measurement_frames < 1:
+        raise ConfigError(f"--measurement-frames must be at least 1, got {cfg.measurement_frames}")
+    if cfg.buffer_size < 2:
+        raise ConfigError(f"--buffer-size must be at least 2, got {cfg.buffer_size}")
+    if cfg.out.exists() and cfg.out.is_dir():
+        raise ConfigError(f"--out {cfg.out} is a folder; expected a file name")
+    scene = load_scene(cfg.scene, check_files=cfg.check_files)
+    lines = keyframe_lines(
+        scene,
+        cfg.measurement_frames,
+        buffer_size=cfg.buffer_size,
+        keyframe_pose_distance=cfg.keyframe_pose_distance,
+        optimal_t=cfg.optimal_t,
+        optimal_R=cfg.optimal_r,
+    )
+    write_text_atomic(cfg.out, "".join(line + "\n" for line in lines))
+    n_lost = sum(1 for line in lines if line == TRACKING_LOST_LINE)
+    print(
+        f"wrote {cfg.out}: {len(lines) - n_lost} keyframes from {len(scene)} frames"
+        + (f", tracking lost {n_lost} times" if n_lost else "")
+    )
+    return 0
