@@ -114,6 +114,15 @@ def test_hololens_scene(hololens_dir):
     assert depth.shape == (360, 540) and 6.0 < depth.max() < 7.0
 
 
+def test_trailing_bytes_after_the_end_marker_are_accepted(tmp_path):
+    rgb = np.zeros((TINY_H, TINY_W, 3), np.uint8)
+    rgb[..., 1] = 200
+    for ext in (".png", ".jpg"):
+        path = tmp_path / f"x{ext}"
+        path.write_bytes(_encode(rgb[..., ::-1], ext) + b"\x00trailer" * 20)  # e.g. a phone's JPEG trailer
+        assert read_image_rgb(path)[5, 5, 1] > 190
+
+
 def test_intrinsics_single_line_is_accepted(tmp_path):
     path = tmp_path / "K.txt"
     path.write_text("10 0 4 0 11 3 0 0 1\n")
@@ -157,7 +166,8 @@ def _write_K(root: Path, text: str) -> None:
 
 def _truncated_jpeg(root: Path) -> None:
     (root / "images" / "00001.png").unlink()
-    data = _encode(np.full((TINY_H, TINY_W, 3), 90, np.uint8), ".jpg")
+    noise = np.random.default_rng(1).integers(0, 256, size=(TINY_H, TINY_W, 3), dtype=np.uint8)
+    data = _encode(noise, ".jpg")  # noise: the entropy-coded scan is long enough to cut into
     (root / "images" / "00001.jpg").write_bytes(data[: len(data) - 40])
 
 

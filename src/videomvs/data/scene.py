@@ -40,6 +40,7 @@ _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _PNG_IEND = b"IEND\xaeB`\x82"
 _JPEG_SOI = b"\xff\xd8"
 _JPEG_EOI = b"\xff\xd9"
+_JPEG_SOS = b"\xff\xda"
 
 
 @dataclass(frozen=True, eq=False)
@@ -115,10 +116,11 @@ def _check_complete(path: Path, data: bytes) -> None:
     if len(data) == 0:
         raise SceneError(f"{path}: the file is empty")
     if data.startswith(_PNG_SIGNATURE):
-        if _PNG_IEND not in data[-64:]:
+        if _PNG_IEND not in data[-64:] and data.rfind(_PNG_IEND) < 0:  # trailing bytes after IEND are tolerated
             raise SceneError(f"{path}: truncated PNG (no IEND chunk at the end of the file)")
     elif data.startswith(_JPEG_SOI):
-        if _JPEG_EOI not in data[-64:]:
+        # the end-of-image marker must follow the last start-of-scan (trailers after it, e.g. from phones, are fine)
+        if _JPEG_EOI not in data[-64:] and data.rfind(_JPEG_EOI) < data.rfind(_JPEG_SOS):
             raise SceneError(f"{path}: truncated JPEG (no end-of-image marker at the end of the file)")
 
 
@@ -253,7 +255,7 @@ def _check_rigid(pose_44: np.ndarray, where: str) -> None:
     err = float(np.abs(R.T @ R - np.eye(3)).max())
     if err > ORTHONORMAL_TOL:
         raise SceneError(
-            f"{where}: the rotation is not orthonormal (max |RᵀR − I| = {err:.3g} > {ORTHONORMAL_TOL:g})"
+            f"{where}: the rotation is not orthonormal (max abs(RᵀR − I) = {err:.3g} > {ORTHONORMAL_TOL:g})"
         )
     det = float(np.linalg.det(R))
     if det <= 0:
