@@ -1,0 +1,91 @@
+"""Reading a prediction folder written by ``videomvs predict SCENE --out PRED_DIR``.
+
+``PRED_DIR/predictions.npz`` holds ``names`` (P image file names), ``depth`` (P×H×W float32 metres at network
+resolution), ``K`` (3×3 intrinsics at that resolution) and ``world_T_cam`` (P×4×4 camera-to-world poses).
+"""
+
+from __future__ import annotations
+
+import os
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from videomvs.errors import VideomvsError
+
+PREDICTIONS_FILE = "predictions.npz"
+
+
+class PredictionsError(VideomvsError):
+    """A prediction folder or its ``predictions.npz`` is missing or malformed."""
+
+
+@dataclass(frozen=True, eq=False)
+class Predictions:
+    """Predicted depth maps of one scene.
+
+    Attributes:
+        names: P image file names (keys into the scene's ``names``).
+        depth: P×H×W float32 depth in metres (0 = no value).
+        K: 3×3 float64 intrinsics at the depth maps' resolution.
+        world_T_cam: P×4×4 float64 camera-to-world poses used for the predictions.
+    """
+
+    names: list[str]
+    depth: np.ndarray
+    K: np.ndarray
+    world_T_cam: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.names)
+
+
+def predictions_path(pred_dir: str | os.PathLike) -> Path:
+    """``PRED_DIR/predictions.npz``."""
+    return Path(pred_dir) / PREDICTIONS_FILE
+
+
+def load_predictions(pred_dir: str | os.PathLike) -> Predictions:
+    """Load and validate ``PRED_DIR/predictions.npz``.
+
+    Raises:
+        PredictionsError: naming the file and the missing or malformed array.
+    """
+    path = predictions_path(pred_dir)
+    if not Path(pred_dir).is_dir():
+        raise PredictionsError(f"{pred_dir}: prediction folder does not exist (write it with 'videomvs predict')")
+    if not path.is_file():
+        raise PredictionsError(f"{path}: no predictions file (write it with 'videomvs predict SCENE --out DIR')")
+    try:
+        with np.load(path, allow_pickle=False) as npz:
+            missing = [k for k in ("names", "depth", "K", "world_T_cam") if k not in npz.files]
+            if missing:
+                raise PredictionsError(f"{path}: missing array(s) {', '.join(missing)} "
+                                       "(expected names, depth, K, world_T_cam)")
+            names, depth, K, poses = npz["names"], npz["depth"], npz["K"], npz["world_T_cam"]
+    except PredictionsError:
+        raise
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
+        raise PredictionsError(f"{path}: not a readable .npz file ({exc})") from None
+    if names.ndim != 1 or names.dtype.kind not in "US":
+        raise PredictionsError(f"{path}: 'names' must be a 1-D string array, got shape {names.shape} "
+                               f"dtype {names.dtype}")
+    p = len(names)
+    if depth.ndim != 3 or depth.shape[0] != p or depth.dtype.kind != "f":
+        raise PredictionsError(f"{path}: 'depth' must be a {p}×H×W float array (one map per name), "
+                               f"got shape {depth.shape} dtype {depth.dtype}")
+    if K.shape != (3, 3) or not np.isfinite(K).all() or K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise PredictionsError(f"{path}: 'K' must be a finite 3×3 matrix with positive focal lengths, "
+                               f"got shape {K.shape}")
+    if poses.shape != (p, 4, 4):
+        raise PredictionsError(f"{path}: 'world_T_cam' must be {p}×4×4, got shape {poses.shape}")
+    if p == 0:
+        raise PredictionsError(f"{path}: holds no predictions")
+    return Predictions(
+        names=[n.decode() if isinstance(n, bytes) else str(n) for n in names],
+        depth=np.asarray(depth, dtype=np.float32),
+        K=np.asarray(K, dtype=np.float64),
+        world_T_cam=np.asarray(poses, dtype=np.float64),
+    )
