@@ -165,41 +165,62 @@ def decode_depth_mm(data: bytes, header: SensHeader, where: str) -> np.ndarray:
     return np.clip(mm, 0, 65535).astype(np.uint16)
 
 
-def warp_color_to_depth(color_rgb: np.ndarray, K_color_33: np.ndarray, K_depth_33: np.ndarray,
-                        depth_size: tuple[int, int], *, official: bool = True) -> np.ndarray:
-    """Resample the colour image into the depth camera's pixel grid (nearest neighbour, black outside).
+class ColorToDepthWarp:
+    """Resample colour images into the depth camera's pixel grid (nearest neighbour, black outside).
 
     Depth pixel ``(x, y)`` (integer centres) maps to the colour position ``H·(x, y, 1)`` with
     ``H = K_colour · K_depth⁻¹`` (same optical centre and orientation assumed, as the official exporter does).
     With ``official=True`` the colour position is additionally multiplied by ``(W_c − 1)/W_c`` and
     ``(H_c − 1)/H_c``, which is what the official exporter's ``grid_sample(align_corners=True)`` with a
     ``(x − W/2)/(W/2)`` normalisation effectively samples (at most one colour pixel at the far edge).
+    The sampling positions are computed once; calling the object warps one image.
 
     Args:
-        color_rgb: Hc×Wc×3 uint8.
         K_color_33, K_depth_33: intrinsics.
+        color_size: ``(width, height)`` of the colour images.
         depth_size: ``(width, height)`` of the depth image.
         official: reproduce the official sampling positions.
+    """
+
+    def __init__(self, K_color_33: np.ndarray, K_depth_33: np.ndarray, color_size: tuple[int, int],
+                 depth_size: tuple[int, int], *, official: bool = True):
+        wc, hc = color_size
+        wd, hd = depth_size
+        H = np.asarray(K_color_33, np.float64) @ np.linalg.inv(np.asarray(K_depth_33, np.float64))
+        xs, ys = np.meshgrid(np.arange(wd, dtype=np.float64), np.arange(hd, dtype=np.float64))
+        pts = H @ np.stack([xs.ravel(), ys.ravel(), np.ones(xs.size)])
+        u = pts[0] / pts[2]  # the third row of K_colour · K_depth⁻¹ is (0, 0, 1): pts[2] == 1
+        v = pts[1] / pts[2]
+        if official:
+            u = u * (wc - 1) / wc
+            v = v * (hc - 1) / hc
+        ui = np.rint(u).astype(np.int64)
+        vi = np.rint(v).astype(np.int64)
+        self.inside = (ui >= 0) & (ui < wc) & (vi >= 0) & (vi < hc)
+        self.flat_index = vi[self.inside] * wc + ui[self.inside]
+        self.color_size = (wc, hc)
+        self.depth_size = (wd, hd)
+
+    def __call__(self, color_rgb: np.ndarray) -> np.ndarray:
+        """Hc×Wc×3 uint8 colour -> Hd×Wd×3 uint8 in the depth camera."""
+        wc, hc = self.color_size
+        if color_rgb.shape[:2] != (hc, wc):
+            raise ValueError(f"colour image is {color_rgb.shape[1]}x{color_rgb.shape[0]}, expected {wc}x{hc}")
+        wd, hd = self.depth_size
+        out = np.zeros((hd * wd, 3), np.uint8)
+        out[self.inside] = color_rgb.reshape(-1, 3)[self.flat_index]
+        return out.reshape(hd, wd, 3)
+
+
+def warp_color_to_depth(color_rgb: np.ndarray, K_color_33: np.ndarray, K_depth_33: np.ndarray,
+                        depth_size: tuple[int, int], *, official: bool = True) -> np.ndarray:
+    """Warp one colour image into the depth camera; see :class:`ColorToDepthWarp`.
 
     Returns:
         Hd×Wd×3 uint8.
     """
     hc, wc = color_rgb.shape[:2]
-    wd, hd = depth_size
-    H = np.asarray(K_color_33, np.float64) @ np.linalg.inv(np.asarray(K_depth_33, np.float64))
-    xs, ys = np.meshgrid(np.arange(wd, dtype=np.float64), np.arange(hd, dtype=np.float64))
-    pts = H @ np.stack([xs.ravel(), ys.ravel(), np.ones(xs.size)])
-    u = pts[0] / pts[2]  # the third row of K_colour · K_depth⁻¹ is (0, 0, 1): pts[2] == 1
-    v = pts[1] / pts[2]
-    if official:
-        u = u * (wc - 1) / wc
-        v = v * (hc - 1) / hc
-    ui = np.rint(u).astype(np.int64)
-    vi = np.rint(v).astype(np.int64)
-    inside = (ui >= 0) & (ui < wc) & (vi >= 0) & (vi < hc)
-    out = np.zeros((hd * wd, 3), np.uint8)
-    out[inside] = color_rgb[vi[inside], ui[inside]]
-    return out.reshape(hd, wd, 3)
+    return ColorToDepthWarp(K_color_33, K_depth_33, (wc, hc), depth_size, official=official)(color_rgb)
 
 
 def iter_sens_frames(path: Path, header: SensHeader, frame_skip: int = 1) -> Iterator[Frame]:
@@ -209,8 +230,8 @@ def iter_sens_frames(path: Path, header: SensHeader, frame_skip: int = 1) -> Ite
         :class:`Frame` at the depth resolution: colour warped into the depth camera, depth in mm, the pose
         (NaN when invalid), named after the source frame index.
     """
-    K_color = header.K_color_44[:3, :3]
-    K_depth = header.K_depth_44[:3, :3]
+    warp = ColorToDepthWarp(header.K_color_44[:3, :3], header.K_depth_44[:3, :3], header.color_size,
+                            header.depth_size)
     with open(path, "rb") as fh:
         fh.seek(header.frames_offset)
         for index in range(header.num_frames):
@@ -225,7 +246,7 @@ def iter_sens_frames(path: Path, header: SensHeader, frame_skip: int = 1) -> Ite
             depth_data = _read_exact(fh, depth_bytes, path, f"frame {index}'s depth")
             depth_mm = decode_depth_mm(depth_data, header, where)
             color = decode_color(color_data, header, where)
-            color = warp_color_to_depth(color, K_color, K_depth, header.depth_size)
+            color = warp(color)
             yield Frame(frame_name(index), color, depth_mm, sanitize_pose(pose))
         # a frame count larger than the file is caught by _read_exact; check we really saw the last frame
         if fh.tell() > path.stat().st_size:
