@@ -16,8 +16,6 @@ import re
 from pathlib import Path
 from typing import Iterator
 
-import numpy as np
-
 from videomvs.convert.common import (
     Candidate,
     ConvertOptions,
