@@ -262,7 +262,7 @@ def test_fuse_and_mesh_metrics_on_hololens(hololens_dir: Path, tmp_path: Path, c
     import rerun as rr
 
     entities = {c.entity_path for c in rr.chunk.RrdReader(rrd).stream()}
-    assert {"/world/mesh", "/world/trajectory"} <= entities
+    assert {"/world/mesh", "/world/trajectory_all"} <= entities
 
     # GT vs itself: perfect
     capsys.readouterr()
@@ -278,6 +278,12 @@ def test_fuse_and_mesh_metrics_on_hololens(hololens_dir: Path, tmp_path: Path, c
     for name, src in (("fpred", pred_dir), ("fexact", exact_dir)):
         assert main(["fuse", str(src), str(hololens_dir), "--out", str(tmp_path / name), "--no-preview"]) == 0
     assert not (tmp_path / "fpred" / "mesh_preview.png").exists()
+    # --ground-truth with a predictions file: the scene depth of the same (predicted) frames
+    assert main(["fuse", str(pred_dir), str(hololens_dir), "--out", str(tmp_path / "fsame"), "--ground-truth",
+                 "--no-preview"]) == 0
+    same = json.loads((tmp_path / "fsame" / "fuse.json").read_text())
+    assert (same["frames_fused"], same["first_frame"], same["last_frame"]) == (10, "00003.png", "00021.png")
+    assert same["source"] == "ground_truth"
     results = {}
     for name in ("fpred", "fexact"):
         assert main(["mesh-metrics", str(tmp_path / name / "mesh.ply"), str(gt_dir / "mesh.ply"),
@@ -317,3 +323,13 @@ def test_fuse_and_mesh_metrics_errors(hololens_dir: Path, tmp_path: Path, capsys
     assert "junk.ply: no vertices could be read" in capsys.readouterr().err
     assert main(["mesh-metrics", str(tmp_path / "plane.ply"), str(tmp_path / "plane.ply"), "--threshold", "0"]) == 2
     assert "--threshold" in capsys.readouterr().err
+
+
+def test_missing_open3d_is_a_clear_user_error(monkeypatch, hololens_dir: Path, tmp_path: Path, capsys):
+    import sys
+
+    monkeypatch.setitem(sys.modules, "open3d", None)  # makes `import open3d` raise ImportError
+    assert main(["fuse", "-", str(hololens_dir), "--out", str(tmp_path / "o"), "--ground-truth"]) == 2
+    err = capsys.readouterr().err
+    assert 'pip install "videomvs[recon]"' in err and "libusb-1.0-0" in err
+    assert not (tmp_path / "o").exists()

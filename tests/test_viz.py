@@ -231,3 +231,21 @@ def test_rerun_recording_of_three_frames_and_a_mesh(tmp_path: Path):
             log_frame(rec, 0, "a.png", image, depth, K, np.eye(4))
             raise RuntimeError("interrupted")
     assert not failed.exists() and not list(tmp_path.glob(".failed*"))
+
+
+def test_missing_optional_packages_are_clear_user_errors(monkeypatch, tmp_path: Path):
+    import sys
+
+    from videomvs.errors import MissingDependencyError
+
+    monkeypatch.setitem(sys.modules, "rerun", None)
+    with pytest.raises(MissingDependencyError, match=r'videomvs\[rerun\]'):
+        open_recording(tmp_path / "x.rrd")
+    monkeypatch.setitem(sys.modules, "matplotlib", None)
+    with pytest.raises(MissingDependencyError, match=r'videomvs\[viz\]'):
+        colormap_lut("cividis")  # not cached yet
+    monkeypatch.setitem(sys.modules, "imageio", None)
+    monkeypatch.setitem(sys.modules, "imageio.v2", None)
+    with pytest.raises(MissingDependencyError, match=r'videomvs\[viz\]'):
+        Mp4Writer(tmp_path / "x.mp4")
+    assert not list(tmp_path.iterdir())

@@ -27,7 +27,8 @@ class FuseConfig:
     """
 
     pred_dir: tyro.conf.Positional[Annotated[Path, tyro.conf.arg(metavar="PRED_DIR")]]
-    """Folder with predictions.npz (names, depth, K, world_T_cam), as written by videomvs predict."""
+    """Folder with predictions.npz (names, depth, K, world_T_cam), as written by videomvs predict. With
+    --ground-truth and no predictions.npz there (e.g. "-"), every scene frame (or --max-frames) is fused."""
     scene: tyro.conf.Positional[Annotated[Path, tyro.conf.arg(metavar="SCENE")]]
     """Scene folder (images/, poses.txt, K.txt; depth/ for --ground-truth)."""
     out: Annotated[Path, tyro.conf.arg(metavar="DIR")]

@@ -9,8 +9,8 @@ Protocol (TransformerFusion / SimpleRecon style, details in docs/reconstruction.
   (1 m). With ``distance="surface"`` (default) it is the exact point-to-triangle distance to the other mesh
   (Open3D ``RaycastingScene``), so a mesh compared with itself scores exactly 0 whatever the sampling density.
   With ``distance="nn"`` it is the nearest-neighbour distance to the other *point set* (``G`` or ``P``), the
-  literal point-to-point protocol of the published tables (it carries a small sampling bias of roughly a third
-  of the GT vertex spacing);
+  literal point-to-point protocol of the published tables (it carries a sampling bias, a fraction of the GT
+  vertex spacing: 1.5 cm accuracy for a 4 cm-voxel TSDF mesh compared with itself);
 * accuracy = mean d(P→GT), completeness = mean d(G→pred), chamfer = (accuracy + completeness) / 2,
   precision = fraction of d(P→GT) < threshold, recall = fraction of d(G→pred) < threshold,
   F-score = 2·P·R / (P + R) (0 when both are 0).

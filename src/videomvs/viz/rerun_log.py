@@ -19,7 +19,8 @@ Entity layout (timeline ``frame`` = the keyframe index ``i``)::
     world/camera/image/depth     DepthImage of the prediction (meter = 1: values are metres)
     world/camera/image/gt_depth  DepthImage of the ground truth, when given
     world/points                 Points3D: the prediction unprojected to world, subsampled, coloured
-    world/trajectory             LineStrips3D: camera centres so far (static whole trajectory: log_trajectory)
+    world/trajectory             LineStrips3D: camera centres so far
+    world/trajectory_all         LineStrips3D (static): a whole trajectory, from log_trajectory
     world/mesh                   Mesh3D (static), from log_mesh
     log                          TextLog "keyframe i: NAME"
 """
@@ -226,11 +227,12 @@ def log_mesh(rec: Recording, mesh_path: str | os.PathLike, entity: str = "world/
     rec.stream.log(entity, rr.Mesh3D(**kwargs), static=True)
 
 
-def log_trajectory(rec: Recording, world_T_cam_n44: np.ndarray, entity: str = "world/trajectory") -> None:
+def log_trajectory(rec: Recording, world_T_cam_n44: np.ndarray, entity: str = "world/trajectory_all") -> None:
     """Log a whole camera trajectory (N×4×4 camera-to-world poses; non-finite ones skipped) as a static
-    line strip of camera centres."""
+    line strip of camera centres (grey; a separate entity from the growing ``world/trajectory`` of
+    :func:`log_frame`, which static data would otherwise hide)."""
     rr = rec._rr
     poses = np.asarray(world_T_cam_n44, dtype=np.float64).reshape(-1, 4, 4)
     centres = poses[np.isfinite(poses).all(axis=(1, 2))][:, :3, 3]
     if len(centres) >= 2:
-        rec.stream.log(entity, rr.LineStrips3D([centres.astype(np.float32)], colors=[255, 80, 0]), static=True)
+        rec.stream.log(entity, rr.LineStrips3D([centres.astype(np.float32)], colors=[150, 150, 150]), static=True)
