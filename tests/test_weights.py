@@ -1,0 +1,124 @@
+"""Project weight files (safetensors + metadata) and the official importer's mapping and errors."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+from collections import OrderedDict
+
+import pytest
+import torch
+
+from _conformance import FIXTURE, VIDEOMVS
+from videomvs.errors import WeightsError
+from videomvs.models import build_network
+from videomvs.official import OFFICIAL_FILES, import_official, map_official_key, read_official_file
+from videomvs.weights import load_state_dict_strict, load_weights, read_metadata, save_weights
+
+LAYOUT = json.loads((FIXTURE / "official_layout.json").read_text())
+
+
+@pytest.mark.parametrize("network, official", [("fusion", "fusionnet"), ("pair", "pairnet")])
+def test_official_layout_maps_one_to_one(network, official):
+    """Every entry of every official file maps onto exactly one project key with the same shape (and vice versa)."""
+    model = build_network(network)
+    own = {k: tuple(v.shape) for k, v in model.state_dict().items()}
+    mapped = {}
+    files = LAYOUT["networks"][official]
+    assert tuple(files) == OFFICIAL_FILES[network]
+    for file_name, info in files.items():
+        for key, shape, _dtype in info["entries"]:
+            new = map_official_key(file_name, key)
+            assert new not in mapped, new
+            mapped[new] = tuple(shape)
+    assert set(mapped) == set(own)
+    for key, shape in mapped.items():
+        assert own[key] == shape or (own[key] == () and shape == (1,)), key
+    n_params = sum(p.numel() for p in model.parameters())
+    assert n_params == sum(f["n_parameters"] for f in files.values())
+
+
+def test_new_torchvision_fpn_names_are_accepted():
+    assert map_official_key("1_feature_pyramid", "fpn.inner_blocks.3.0.weight") == "feature_pyramid.inner_blocks.3.weight"
+    assert map_official_key("1_feature_pyramid", "fpn.layer_blocks.0.bias") == "feature_pyramid.layer_blocks.0.bias"
+    with pytest.raises(WeightsError, match="unexpected key"):
+        map_official_key("2_encoder", "something.else")
+
+
+def test_real_official_file_reads_with_weights_only():
+    state = read_official_file(FIXTURE / "official_fpn" / "1_feature_pyramid")
+    assert set(state) == {k for k, _, _ in LAYOUT["networks"]["fusionnet"]["1_feature_pyramid"]["entries"]}
+    assert all(v.device.type == "cpu" for v in state.values())
+
+
+def test_save_load_round_trip(tmp_path):
+    torch.manual_seed(0)
+    model = build_network("fusion", hyper_channels=4, n_planes=8).eval()
+    path = save_weights(model, tmp_path / "w.safetensors", provenance={"source": "test"})
+    meta = read_metadata(path)
+    assert meta["network"] == "fusion" and meta["arch"]["hyper_channels"] == 4 and meta["provenance"]["source"] == "test"
+    loaded = load_weights(path)
+    assert type(loaded) is type(model) and loaded.arch == model.arch
+    for (k, a), (k2, b) in zip(model.state_dict().items(), loaded.state_dict().items()):
+        assert k == k2 and torch.equal(a, b), k
+    half = load_weights(save_weights(model, tmp_path / "h.safetensors", provenance={}, dtype=torch.float16))
+    assert half.decoder.head_full[0].weight.dtype == torch.float32  # stored fp16, loaded into fp32 modules
+    with pytest.raises(WeightsError, match="'fusion' network"):
+        load_weights(path, network="pair")
+
+
+def test_strict_loading_names_the_problems():
+    model = build_network("pair", hyper_channels=4, n_planes=8)
+    state = OrderedDict(model.state_dict())
+    bad = OrderedDict(state)
+    del bad["decoder.head_full.0.bias"]
+    bad["decoder.extra.weight"] = torch.zeros(1)
+    bad["encoder.aggregator0.0.weight"] = torch.zeros(1, 2, 3, 3)
+    with pytest.raises(WeightsError) as info:
+        load_state_dict_strict(model, bad, "bad.safetensors")
+    msg = str(info.value)
+    assert "bad.safetensors" in msg and "decoder.head_full.0.bias" in msg and "decoder.extra.weight" in msg
+    assert "encoder.aggregator0.0.weight" in msg and "shape" in msg
+
+
+def test_corrupt_and_foreign_weight_files(tmp_path):
+    junk = tmp_path / "junk.safetensors"
+    junk.write_bytes(b"not a safetensors file at all")
+    with pytest.raises(WeightsError, match="junk.safetensors"):
+        read_metadata(junk)
+    with pytest.raises(WeightsError, match="not found"):
+        read_metadata(tmp_path / "absent.safetensors")
+    from safetensors.torch import save_file
+
+    save_file({"x": torch.zeros(1)}, str(tmp_path / "foreign.safetensors"))
+    with pytest.raises(WeightsError, match="format"):
+        read_metadata(tmp_path / "foreign.safetensors")
+
+
+def test_importer_errors(tmp_path):
+    folder = tmp_path / "weights"
+    folder.mkdir()
+    with pytest.raises(WeightsError, match="missing official fusionnet weight files"):
+        import_official(folder, "fusion")
+    for name in OFFICIAL_FILES["pair"]:
+        (folder / name).write_bytes(b"\x80\x02garbage")
+    with pytest.raises(WeightsError, match="0_feature_extractor"):
+        import_official(folder, "pair")
+    out = tmp_path / "out.safetensors"
+    proc = subprocess.run(VIDEOMVS + ["import-official", str(folder), "--network", "pair", "--out", str(out)],
+                          capture_output=True, text=True)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr and "0_feature_extractor" in proc.stderr
+    assert not out.exists()
+
+
+def test_importer_refuses_arbitrary_pickles(tmp_path):
+    import pickle
+
+    class Payload:
+        def __reduce__(self):
+            return (print, ("this must never run",))
+
+    path = tmp_path / "0_feature_extractor"
+    path.write_bytes(pickle.dumps({"layer1.0.weight": Payload()}))
+    with pytest.raises(WeightsError, match="weights_only"):
+        read_official_file(path)
