@@ -49,6 +49,8 @@ class FuseConfig:
     """Render DIR/mesh_preview.png."""
     rerun: Annotated[Path | None, tyro.conf.arg(metavar="FILE.rrd")] = None
     """Also save a rerun recording of the mesh and the camera trajectory."""
+    rerun_recording_id: str | None = None
+    """Recording id of the .rrd (files with one id, e.g. this and `predict --rerun`, open as one recording)."""
 
 
 @dataclass
@@ -166,7 +168,7 @@ def run(cfg: FuseConfig) -> int:
     if cfg.rerun is not None:
         from videomvs.viz.rerun_log import log_mesh, log_trajectory, open_recording
 
-        with open_recording(cfg.rerun) as rec:
+        with open_recording(cfg.rerun, recording_id=cfg.rerun_recording_id) as rec:
             log_mesh(rec, out / MESH_FILE)
             log_trajectory(rec, poses)
     print(f"fused {fusion.n_integrated} frames of {source} (voxel {fusion.voxel:g} m, trunc {fusion.trunc:g} m, "

@@ -53,6 +53,8 @@ class PredictConfig:
     """CPU threads for torch (default: torch's choice)."""
     rerun: Path | None = None
     """Also write a rerun recording (.rrd) of the trajectory, images, depth and point clouds."""
+    rerun_recording_id: str | None = None
+    """Recording id of the .rrd (files with one id, e.g. this and `fuse --rerun`, open as one recording)."""
     progress: bool = True
     """Show a progress bar."""
 
@@ -93,11 +95,8 @@ def run(cfg: PredictConfig) -> int:
     import numpy as np
     import torch
 
-    from videomvs.commands.evaluate import _json_safe
     from videomvs.data.scene import load_scene
-    from videomvs.io_utils import save_npz_atomic, write_json_atomic, write_png_atomic, write_text_atomic
-    from videomvs.metrics import evaluate_predictions, format_table
-    from videomvs.online import OnlineDepthPredictor, parse_index_lines, predict_scene
+    from videomvs.online import OnlineDepthPredictor, parse_index_lines
     from videomvs.weights import load_weights
 
     # 1. everything that can be checked without the model, before any output exists
@@ -132,21 +131,36 @@ def run(cfg: PredictConfig) -> int:
     if cfg.rerun is not None:
         from videomvs.viz.rerun_log import log_trajectory, open_recording
 
-        recording = open_recording(cfg.rerun)
+        recording = open_recording(cfg.rerun, recording_id=cfg.rerun_recording_id)
         valid = np.isfinite(scene.world_T_cam).all(axis=(1, 2))
         log_trajectory(recording, scene.world_T_cam[valid])
 
     # 3. predict, writing per-keyframe files as they come
     out = cfg.out
     out.mkdir(parents=True, exist_ok=True)
-    from videomvs.viz.colormap import add_colorbar, colorize_depth
-
-    import cv2
-
     predictions = []
     used_lines: list[str] = []
-    lost_seen = 0
     t0 = time.perf_counter()
+    try:
+        _predict_all(cfg, scene, predictor, index_lines, recording, out, predictions, used_lines)
+    except BaseException:
+        if recording is not None:
+            recording.close(keep=False)
+        raise
+    elapsed = time.perf_counter() - t0
+    _finish(cfg, scene, predictor, index_lines, recording, out, predictions, used_lines, elapsed, size,
+            weights_path, network, meta)
+    return 0
+
+
+def _predict_all(cfg, scene, predictor, index_lines, recording, out, predictions, used_lines) -> None:
+    import cv2
+    import numpy as np
+
+    from videomvs.io_utils import write_png_atomic
+    from videomvs.online import predict_scene
+    from videomvs.viz.colormap import add_colorbar, colorize_depth
+
     for pred in predict_scene(predictor, scene, index_lines=index_lines, max_frames=cfg.max_frames,
                               progress=cfg.progress):
         predictions.append(pred)
@@ -164,7 +178,17 @@ def run(cfg: PredictConfig) -> int:
             gt = scene.depth(pred.index) if scene.has_depth else None
             log_frame(recording, pred.index, pred.name or "", scene.image(pred.index), pred.depth_hw,
                       predictor.network_K, pred.world_T_cam, gt_depth_hw=gt)
-    elapsed = time.perf_counter() - t0
+
+
+def _finish(cfg, scene, predictor, index_lines, recording, out, predictions, used_lines, elapsed, size,
+            weights_path, network, meta) -> None:
+    import numpy as np
+
+    from videomvs.commands.evaluate import _json_safe
+    from videomvs.io_utils import save_npz_atomic, write_json_atomic, write_text_atomic
+    from videomvs.metrics import evaluate_predictions, format_table
+
+    lost_seen = 0
     if index_lines is not None:
         lost_seen = sum(1 for line in index_lines if line is None)
     if not predictions:
@@ -204,4 +228,3 @@ def run(cfg: PredictConfig) -> int:
         print(f"wrote {cfg.rerun}")
     print(f"wrote {out}/predictions.npz, depth/, preview/, keyframes.txt, config.json"
           + (", metrics.json" if scene.has_depth and predictions else ""))
-    return 0

@@ -61,7 +61,7 @@ class Recording:
         camera_centres: world camera centres logged so far (for the trajectory).
     """
 
-    def __init__(self, path: str | os.PathLike, app_id: str = "videomvs") -> None:
+    def __init__(self, path: str | os.PathLike, app_id: str = "videomvs", recording_id: str | None = None) -> None:
         rr = require_rerun()
         self._rr = rr
         self.path = Path(path)
@@ -69,7 +69,11 @@ class Recording:
         fd, tmp = tempfile.mkstemp(prefix=f".{self.path.stem}.", suffix=".tmp.rrd", dir=self.path.parent)
         os.close(fd)
         self._tmp = Path(tmp)
-        self.stream = rr.RecordingStream(app_id)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(self._tmp, 0o666 & ~umask)  # mkstemp makes 0600
+        # files written with the same recording_id open as one recording in the viewer
+        self.stream = rr.RecordingStream(app_id, recording_id=recording_id)
         self.stream.save(str(self._tmp))
         self.camera_centres: list[np.ndarray] = []
         self.closed = False
@@ -97,13 +101,13 @@ class Recording:
         self.close(keep=exc_type is None)
 
 
-def open_recording(path: str | os.PathLike, app_id: str = "videomvs") -> Recording:
+def open_recording(path: str | os.PathLike, app_id: str = "videomvs", recording_id: str | None = None) -> Recording:
     """Open an offline recording that will be saved to ``path`` (an ``.rrd`` file) on :meth:`Recording.close`.
 
     Raises:
         MissingDependencyError: rerun-sdk is not installed.
     """
-    return Recording(path, app_id=app_id)
+    return Recording(path, app_id=app_id, recording_id=recording_id)
 
 
 def _resize(array: np.ndarray, size_wh: tuple[int, int], nearest: bool) -> np.ndarray:

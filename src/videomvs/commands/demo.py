@@ -1,0 +1,154 @@
+"""``videomvs demo``: the whole system on the embedded default — a generated synthetic scene and the bundled weights.
+
+Generates (or reuses from the cache) a synthetic posed RGB-D scene, predicts its keyframes online with the bundled
+fusion model, and writes depth maps, previews, strip pictures (input | prediction | ground truth | error), metrics,
+an mp4, the TSDF mesh of the predictions and of the ground truth with mesh metrics, and a rerun recording.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Literal
+
+from videomvs.errors import ConfigError
+
+
+def default_cache_dir() -> Path:
+    """``$XDG_CACHE_HOME/videomvs`` (default ``~/.cache/videomvs``)."""
+    return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "videomvs"
+
+
+@dataclass
+class DemoConfig:
+    """Run the demo on a generated synthetic scene and the bundled default weights."""
+
+    out: Path = Path("demo-output")
+    """Output folder."""
+    seed: int = 7
+    """Seed of the synthetic scene."""
+    frames: int = 150
+    """Frames of the synthetic scene (30 fps)."""
+    size: str = "320x256"
+    """Synthetic image size WIDTHxHEIGHT (the network runs at the same size)."""
+    network: Literal["fusion", "pair"] = "fusion"
+    """Network to run."""
+    weights: Path | None = None
+    """Weights file (default: the bundled weights of --network)."""
+    cache_dir: Path | None = None
+    """Where generated scenes are cached (default: $XDG_CACHE_HOME/videomvs)."""
+    strips: int = 4
+    """Keyframes shown in strip.png."""
+    reconstruction: bool = True
+    """Also TSDF-fuse meshes (needs the recon extra, Open3D) and compute mesh metrics against the ground truth."""
+    video: bool = True
+    """Also write video.mp4 (needs imageio-ffmpeg)."""
+    rerun: bool = True
+    """Also write rerun recordings (recording.rrd, mesh.rrd; needs rerun-sdk)."""
+    threads: int | None = None
+    """CPU threads for torch."""
+    progress: bool = True
+    """Show progress bars."""
+
+
+def ensure_scene(cfg: DemoConfig) -> Path:
+    """The cached synthetic scene for ``cfg`` (generated once)."""
+    from videomvs.commands.predict import parse_size
+    from videomvs.synthetic import SyntheticConfig, write_scene
+
+    try:
+        width, height = (int(v) for v in cfg.size.lower().split("x"))
+    except ValueError:
+        raise ConfigError(f"--size must look like WIDTHxHEIGHT, got {cfg.size!r}") from None
+    parse_size(cfg.size)
+    synth = SyntheticConfig(seed=cfg.seed, n_frames=cfg.frames, width=width, height=height)
+    key = hashlib.sha256(json.dumps(asdict(synth), sort_keys=True).encode()).hexdigest()[:12]
+    cache = cfg.cache_dir or default_cache_dir()
+    scene = cache / f"synthetic-seed{cfg.seed}-{cfg.frames}f-{width}x{height}-{key}"
+    if (scene / "poses.txt").is_file():
+        print(f"scene: {scene} (cached)")
+        return scene
+    print(f"scene: generating {scene}")
+    cache.mkdir(parents=True, exist_ok=True)
+    write_scene(synth, scene, progress=cfg.progress)
+    return scene
+
+
+def run(cfg: DemoConfig) -> int:
+    import numpy as np
+
+    from videomvs.commands.predict import PredictConfig, resolve_weights
+    from videomvs.commands.predict import run as run_predict
+    from videomvs.data.scene import load_scene
+    from videomvs.io_utils import write_json_atomic, write_png_atomic
+    from videomvs.viz.colormap import strip_image
+
+    if cfg.strips < 0:
+        raise ConfigError("--strips must be ≥ 0")
+    resolve_weights(cfg.weights, cfg.network)  # fail early, before generating anything
+    out = cfg.out
+    scene_dir = ensure_scene(cfg)
+    recording_id = f"videomvs-demo-{scene_dir.name}"
+    pred_dir = out / "prediction"
+    run_predict(PredictConfig(
+        scene=scene_dir, out=pred_dir, weights=cfg.weights, network=cfg.network, size=cfg.size, threads=cfg.threads,
+        rerun=(out / "recording.rrd") if cfg.rerun else None, rerun_recording_id=recording_id, progress=cfg.progress,
+    ))
+    written = [pred_dir / "predictions.npz", pred_dir / "depth", pred_dir / "preview", pred_dir / "metrics.json"]
+    if cfg.rerun:
+        written.append(out / "recording.rrd")
+
+    # strips of a few keyframes, spread over the sequence, stacked into one picture
+    scene = load_scene(scene_dir, check_files=False)
+    with np.load(pred_dir / "predictions.npz") as data:
+        names = [str(n) for n in data["names"]]
+        depth = data["depth"]
+    if not names:
+        print("no keyframes were predicted; nothing more to show")
+        return 0
+    picks = sorted(set(np.linspace(0, len(names) - 1, min(cfg.strips, len(names))).round().astype(int).tolist()))
+    strips = []
+    for p in picks:
+        i = scene.index_of(names[p])
+        strip = strip_image(scene.image(i), depth[p], scene.depth(i), depth_range=(0.0, 6.0), error_max=0.5,
+                            title=f"keyframe {names[p]}")
+        write_png_atomic(out / "strips" / f"strip_{Path(names[p]).stem}.png", strip)
+        strips.append(strip)
+    if strips:
+        write_png_atomic(out / "strip.png", np.concatenate(strips, axis=0))
+        written += [out / "strip.png", out / "strips"]
+
+    if cfg.video:
+        from videomvs.commands.video import VideoConfig
+        from videomvs.commands.video import run as run_video
+
+        run_video(VideoConfig(pred_dir=pred_dir, scene=scene_dir, out=out / "video.mp4", depth_max=6.0))
+        written.append(out / "video.mp4")
+
+    if cfg.reconstruction:
+        from videomvs.commands.fuse import FuseConfig
+        from videomvs.commands.fuse import run as run_fuse
+        from videomvs.recon.mesh_metrics import evaluate_mesh_files, format_metrics_table
+
+        run_fuse(FuseConfig(pred_dir=pred_dir, scene=scene_dir, out=out / "mesh", max_depth=6.0,
+                            rerun=(out / "mesh.rrd") if cfg.rerun else None, rerun_recording_id=recording_id))
+        run_fuse(FuseConfig(pred_dir=pred_dir, scene=scene_dir, out=out / "mesh_gt", max_depth=6.0,
+                            ground_truth=True, preview=True))
+        metrics = evaluate_mesh_files(out / "mesh" / "mesh.ply", out / "mesh_gt" / "mesh.ply")
+        write_json_atomic(out / "mesh_metrics.json", metrics.as_dict())
+        print("mesh metrics of the predicted mesh against the ground-truth fusion (same frames):")
+        print(format_metrics_table(metrics))
+        written += [out / "mesh" / "mesh.ply", out / "mesh" / "mesh_preview.png", out / "mesh_gt" / "mesh.ply",
+                    out / "mesh_metrics.json"]
+        if cfg.rerun:
+            written.append(out / "mesh.rrd")
+
+    print("\nwrote:")
+    for path in written:
+        print(f"  {path}")
+    if cfg.rerun:
+        print(f"view the 3-D recording with: rerun {out / 'recording.rrd'} {out / 'mesh.rrd' if cfg.reconstruction else ''}")
+    return 0
