@@ -1,0 +1,75 @@
+"""``videomvs synth``: generate a synthetic posed RGB-D scene in the scene layout of real data."""
+
+from __future__ import annotations
+
+import re
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from videomvs.errors import ConfigError
+
+
+@dataclass
+class SynthConfig:
+    """Generate a synthetic scene: images/, depth/ (uint16 mm), poses.txt (camera-to-world), K.txt."""
+
+    out: Path
+    """Output folder (must not exist unless --overwrite); written as OUT.tmp-* and renamed when complete."""
+    seed: int = 0
+    """Random seed: the same seed gives identical files."""
+    frames: int = 200
+    """Number of frames."""
+    size: str = "320x256"
+    """Image size as WIDTHxHEIGHT."""
+    objects: int | None = None
+    """Number of objects in the room (0-60); default: 10-40 depending on the room size."""
+    fps: float = 30.0
+    """Frame rate (Hz) that the camera speeds refer to."""
+    hfov_deg: float | None = None
+    """Horizontal field of view in degrees; default: drawn in [55, 70]."""
+    noise_std: float = 1.5
+    """Gaussian sensor noise, standard deviation in 8-bit grey levels."""
+    exposure_jitter: float = 0.0
+    """Standard deviation of the slowly varying log exposure (0.1 = about ±10 %)."""
+    blur_sigma: float = 0.0
+    """Largest per-frame Gaussian blur in pixels (0 = sharp)."""
+    device: str = "cpu"
+    """Torch device to render on, e.g. cpu or cuda."""
+    overwrite: bool = False
+    """Replace an existing output folder (only once the new scene is complete)."""
+    progress: bool = True
+    """Show a progress bar."""
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    """``"WxH"`` → ``(W, H)``; raises :class:`ConfigError` on anything else."""
+    match = re.fullmatch(r"\s*(\d+)\s*[xX×]\s*(\d+)\s*", text)
+    if not match:
+        raise ConfigError(f"--size must look like 320x256 (WIDTHxHEIGHT), got {text!r}")
+    return int(match.group(1)), int(match.group(2))
+
+
+def run(config: SynthConfig) -> int:
+    """Write the scene; prints where it went and the rendering speed. Returns 0."""
+    import torch
+
+    from videomvs.synthetic import SyntheticConfig, write_scene
+
+    width, height = parse_size(config.size)
+    if config.device.startswith("cuda") and not torch.cuda.is_available():
+        raise ConfigError(f"--device {config.device}: CUDA is not available in this torch build / machine")
+    try:
+        torch.device(config.device)
+    except RuntimeError as exc:
+        raise ConfigError(f"--device {config.device!r} is not a torch device: {exc}") from None
+    synthetic = SyntheticConfig(seed=config.seed, n_frames=config.frames, width=width, height=height,
+                                n_objects=config.objects, fps=config.fps, hfov_deg=config.hfov_deg,
+                                noise_std=config.noise_std, exposure_jitter=config.exposure_jitter,
+                                blur_sigma=config.blur_sigma)
+    start = time.perf_counter()
+    out = write_scene(synthetic, config.out, progress=config.progress, device=config.device,
+                      overwrite=config.overwrite)
+    elapsed = time.perf_counter() - start
+    print(f"wrote {config.frames} frames ({width}x{height}) to {out} in {elapsed:.1f} s")
+    return 0

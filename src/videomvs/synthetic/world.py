@@ -1,0 +1,175 @@
+"""The synthetic world: a seeded room + trajectory + camera, rendered frame by frame in memory."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Iterator
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from videomvs.errors import ConfigError
+from videomvs.synthetic.intrinsics import sample_intrinsics
+from videomvs.synthetic.render import Renderer, RenderOutput, limit_cpu_threads
+from videomvs.synthetic.scene import GeneratedScene, generate_scene
+from videomvs.synthetic.trajectory import smooth_noise, generate_trajectory
+
+
+@dataclass
+class SyntheticConfig:
+    """Parameters of one synthetic posed RGB-D video; the same values give identical frames."""
+
+    seed: int = 0
+    """Random seed: it determines the room, objects, textures, lights, trajectory, intrinsics and noise."""
+    n_frames: int = 200
+    """Number of frames."""
+    width: int = 320
+    """Image width in pixels."""
+    height: int = 256
+    """Image height in pixels."""
+    n_objects: int | None = None
+    """Number of objects in the room (0–60); None draws 10–40 depending on the floor area."""
+    fps: float = 30.0
+    """Frame rate (Hz) that the trajectory speeds refer to."""
+    min_speed: float = 0.1
+    """Slowest walking speed while moving (m/s); pauses have speed 0."""
+    max_speed: float = 0.5
+    """Fastest walking speed (m/s)."""
+    hfov_deg: float | None = None
+    """Horizontal field of view in degrees; None draws it in [55, 70]."""
+    noise_std: float = 1.5
+    """Standard deviation of the Gaussian sensor noise, in 8-bit grey levels (0 = none)."""
+    exposure_jitter: float = 0.0
+    """Standard deviation of the slowly varying log exposure gain (e.g. 0.1 ≈ ±10 %; 0 = constant exposure)."""
+    blur_sigma: float = 0.0
+    """Largest per-frame Gaussian blur sigma in pixels (each frame draws one in [0, blur_sigma]; 0 = sharp)."""
+    texture_size: int = 256
+    """Side of each surface texture in texels (power of two)."""
+
+    def validate(self) -> None:
+        """Raise :class:`~videomvs.errors.ConfigError` if a value is out of range."""
+        if self.n_frames < 1:
+            raise ConfigError(f"n_frames must be ≥ 1, got {self.n_frames}")
+        if self.width < 8 or self.height < 8:
+            raise ConfigError(f"image size must be at least 8x8, got {self.width}x{self.height}")
+        if self.n_objects is not None and not 0 <= self.n_objects <= 60:
+            raise ConfigError(f"n_objects must be in [0, 60], got {self.n_objects}")
+        if not self.fps > 0:
+            raise ConfigError(f"fps must be positive, got {self.fps}")
+        if not 0 <= self.min_speed <= self.max_speed <= 3.0:
+            raise ConfigError(f"need 0 ≤ min_speed ≤ max_speed ≤ 3 m/s, got {self.min_speed}, {self.max_speed}")
+        if self.hfov_deg is not None and not 20.0 <= self.hfov_deg <= 120.0:
+            raise ConfigError(f"hfov_deg must be in [20, 120], got {self.hfov_deg}")
+        if self.noise_std < 0 or self.exposure_jitter < 0 or self.blur_sigma < 0:
+            raise ConfigError("noise_std, exposure_jitter and blur_sigma must be ≥ 0")
+        if self.texture_size < 8 or self.texture_size & (self.texture_size - 1):
+            raise ConfigError(f"texture_size must be a power of two ≥ 8, got {self.texture_size}")
+
+
+@dataclass
+class SyntheticFrame:
+    """One frame: ``image_hw3`` uint8 RGB, ``depth_hw`` float32 metres (camera z), ``world_T_cam`` (4, 4), ``K_33``."""
+
+    index: int
+    image_hw3: np.ndarray
+    depth_hw: np.ndarray
+    world_T_cam: np.ndarray
+    K_33: np.ndarray
+
+
+class SyntheticScene:
+    """A seeded synthetic scene: room, objects, textures, lights, trajectory and intrinsics.
+
+    Construction draws everything from ``numpy.random.default_rng(config.seed)`` (same seed ⇒ same scene);
+    frames are rendered on demand, in any order, on ``device`` (with ``cpu_threads`` torch threads on the CPU, see
+    :func:`~videomvs.synthetic.render.limit_cpu_threads`).
+
+    Attributes:
+        config: the configuration.
+        K_33: (3, 3) float64 intrinsics at ``config.width × config.height``.
+        world_T_cam: (N, 4, 4) float64 camera-to-world poses.
+        generated: the room geometry, free-space map and points of interest.
+    """
+
+    def __init__(self, config: SyntheticConfig, *, device: str | torch.device = "cpu",
+                 cpu_threads: int | None = 1) -> None:
+        config.validate()
+        self.config = config
+        rng = np.random.default_rng(config.seed)
+        self.generated: GeneratedScene = generate_scene(rng, n_objects=config.n_objects,
+                                                        texture_size=config.texture_size)
+        self.K_33 = sample_intrinsics(rng, config.width, config.height, config.hfov_deg)
+        self.world_T_cam = generate_trajectory(rng, self.generated.free_space, self.generated.targets,
+                                               config.n_frames, fps=config.fps,
+                                               speed_range=(config.min_speed, config.max_speed))
+        n = config.n_frames
+        self._log_gain = smooth_noise(rng, n, 1.5 * config.fps, config.exposure_jitter)
+        self._blur = rng.uniform(0.0, 1.0, n) * config.blur_sigma
+        self._noise_seed = int(rng.integers(2**62))
+        self.renderer = Renderer(self.generated.geometry, self.K_33, config.width, config.height, device=device,
+                                 cpu_threads=cpu_threads)
+
+    def __len__(self) -> int:
+        return self.config.n_frames
+
+    @property
+    def device(self) -> torch.device:
+        """Device that frames are rendered on."""
+        return self.renderer.device
+
+    def _index(self, i: int) -> int:
+        if not -len(self) <= i < len(self):
+            raise IndexError(f"frame {i} out of range for {len(self)} frames")
+        return i % len(self)
+
+    def render_raw(self, i: int) -> RenderOutput:
+        """Noise-free render of frame ``i`` (torch tensors on the device; see :class:`RenderOutput`)."""
+        return self.renderer.render(self.world_T_cam[self._index(i)])
+
+    def render_torch(self, i: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Frame ``i`` as tensors on the device, with exposure, blur and sensor noise applied.
+
+        Returns:
+            ``(image_hw3, depth_hw)``: (H, W, 3) uint8 RGB and (H, W) float32 depth in metres.
+        """
+        with torch.no_grad(), limit_cpu_threads(self.renderer.cpu_threads, self.device):
+            return self._render_torch(self._index(i))
+
+    def _render_torch(self, i: int) -> tuple[torch.Tensor, torch.Tensor]:
+        out = self.renderer.render(self.world_T_cam[i])
+        image = out.image_hw3
+        if self._log_gain[i] != 0.0:
+            image = image * math.exp(self._log_gain[i])
+        if self._blur[i] >= 0.3:
+            image = _gaussian_blur_hw3(image, float(self._blur[i]))
+        image = image * 255.0
+        if self.config.noise_std > 0:
+            gen = torch.Generator(device=self.device)
+            gen.manual_seed((self._noise_seed + i * 1_000_003) % (2**63))
+            noise = torch.randn(image.shape, generator=gen, device=self.device, dtype=torch.float32)
+            image = image + self.config.noise_std * noise
+        return image.round_().clamp_(0.0, 255.0).to(torch.uint8), out.depth_hw
+
+    def render(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        """Frame ``i``: ``(image_hw3, depth_hw)``, (H, W, 3) uint8 RGB and (H, W) float32 metres (camera z)."""
+        image, depth = self.render_torch(i)
+        return image.cpu().numpy(), depth.cpu().numpy()
+
+    def frames(self) -> Iterator[SyntheticFrame]:
+        """All frames in order, rendered one at a time."""
+        for i in range(len(self)):
+            image, depth = self.render(i)
+            yield SyntheticFrame(i, image, depth, self.world_T_cam[i].copy(), self.K_33.copy())
+
+
+def _gaussian_blur_hw3(image_hw3: torch.Tensor, sigma: float) -> torch.Tensor:
+    radius = max(int(math.ceil(2.5 * sigma)), 1)
+    x = torch.arange(-radius, radius + 1, dtype=torch.float32, device=image_hw3.device)
+    kernel = torch.exp(-0.5 * (x / sigma) ** 2)
+    kernel = kernel / kernel.sum()
+    img = image_hw3.permute(2, 0, 1).unsqueeze(1)  # (3, 1, H, W)
+    img = F.conv2d(F.pad(img, (radius, radius, 0, 0), mode="replicate"), kernel.view(1, 1, 1, -1))
+    img = F.conv2d(F.pad(img, (0, 0, radius, radius), mode="replicate"), kernel.view(1, 1, -1, 1))
+    return img.squeeze(1).permute(1, 2, 0)

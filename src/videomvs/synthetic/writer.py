@@ -1,0 +1,99 @@
+"""Write a synthetic scene to disk in the project's scene layout (the layout of real data).
+
+``DIR/images/NNNNN.png`` (8-bit colour; OpenCV writes BGR order as usual), ``DIR/depth/NNNNN.png`` (uint16
+millimetres, 0 = no value), ``DIR/poses.txt`` (one row-major 4×4 ``world_T_cam`` per line), ``DIR/K.txt`` (3×3)
+and ``DIR/synthetic.json`` (the generating configuration). The scene is written into ``DIR.tmp-XXXX`` beside
+``DIR`` and renamed to ``DIR`` only when complete, so ``DIR`` is never seen half-written.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from videomvs import __version__
+from videomvs.errors import ConfigError
+from videomvs.io_utils import write_json_atomic, write_png_atomic, write_text_atomic
+from videomvs.synthetic.world import SyntheticConfig, SyntheticScene
+
+#: Largest depth (m) representable as uint16 millimetres; deeper pixels are written as 0 (no value).
+MAX_DEPTH_MM = 65535
+
+
+def depth_to_mm(depth_hw: np.ndarray) -> np.ndarray:
+    """Metres → uint16 millimetres (rounded); non-finite, ≤ 0 or too deep values become 0.
+
+    Args:
+        depth_hw: (H, W) float depth in metres.
+    Returns:
+        (H, W) uint16.
+    """
+    depth_hw = np.asarray(depth_hw, dtype=np.float64)
+    mm = np.round(depth_hw * 1000.0)
+    valid = np.isfinite(mm) & (mm > 0) & (mm <= MAX_DEPTH_MM)
+    return np.where(valid, mm, 0).astype(np.uint16)
+
+
+def rows_text(rows_2d: np.ndarray) -> str:
+    """One line per row, numbers as ``%.18e`` separated by spaces (as ``numpy.savetxt`` writes the real data).
+
+    Args:
+        rows_2d: (R, C) numbers; e.g. (N, 16) flattened poses or a (3, 3) K.
+    """
+    return "".join(" ".join(f"{v:.18e}" for v in row) + "\n" for row in np.asarray(rows_2d, dtype=np.float64))
+
+
+def write_scene(config: SyntheticConfig, out_dir: str | os.PathLike, *, progress: bool = True,
+                device: str | torch.device = "cpu", overwrite: bool = False) -> Path:
+    """Generate the scene of ``config`` and write it to ``out_dir``.
+
+    Args:
+        config: scene parameters.
+        out_dir: destination folder; it must not exist unless ``overwrite``.
+        progress: show a tqdm progress bar.
+        device: torch device to render on.
+        overwrite: replace an existing ``out_dir`` (only after the new scene is complete).
+    Returns:
+        The written folder.
+    Raises:
+        ConfigError: ``out_dir`` exists (and not ``overwrite``) or is not a folder, or the config is invalid.
+    """
+    out = Path(out_dir)
+    if out.exists() and not (overwrite and out.is_dir()):
+        what = "is not a folder" if not out.is_dir() else "already exists (use --overwrite to replace it)"
+        raise ConfigError(f"output {out} {what}")
+    config.validate()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    scene = SyntheticScene(config, device=device)
+    tmp = Path(tempfile.mkdtemp(prefix=f"{out.name}.tmp-", dir=out.parent))
+    try:
+        for frame in tqdm(scene.frames(), total=len(scene), desc=f"synth {out.name}", unit="frame",
+                          disable=not progress):
+            name = f"{frame.index:05d}.png"
+            write_png_atomic(tmp / "images" / name, frame.image_hw3)
+            write_png_atomic(tmp / "depth" / name, depth_to_mm(frame.depth_hw))
+        write_text_atomic(tmp / "poses.txt", rows_text(scene.world_T_cam.reshape(-1, 16)))
+        write_text_atomic(tmp / "K.txt", rows_text(scene.K_33))
+        write_json_atomic(tmp / "synthetic.json", {
+            "generator": "videomvs.synthetic", "version": __version__, "config": dataclasses.asdict(config),
+            "room_size_m": list(scene.generated.geometry.room.size),
+            "n_objects": len(scene.generated.geometry.objects)})
+        if out.exists():
+            old = Path(tempfile.mkdtemp(prefix=f"{out.name}.old-", dir=out.parent))
+            os.replace(out, old / out.name)
+            os.replace(tmp, out)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return out
+
