@@ -112,7 +112,11 @@ def _direct_frames(scene_dir: Path, weights: Path, n_measurement: int) -> list[d
     scene = load_scene(scene_dir, max_frames=MAX_FRAMES)
     predictor = OnlineDepthPredictor(load_weights(weights), scene.K, scene.image_size, network_size=SIZE,
                                      n_measurement=n_measurement)
-    return [{"index": p.index, **depth_metrics(p.depth_hw, scene.depth(p.index))}
+    import cv2
+
+    # the official protocol: ground truth nearest-resized to the network resolution
+    return [{"index": p.index,
+             **depth_metrics(p.depth_hw, cv2.resize(scene.depth(p.index), SIZE, interpolation=cv2.INTER_NEAREST))}
             for p in predict_scene(predictor, scene, max_frames=MAX_FRAMES, progress=False)]
 
 
@@ -210,6 +214,18 @@ def test_rerun_reuses_cached_predictions(suite, main_run, capsys, tmp_path):
     assert "0 scene run(s) predicted, 12 read from the cache" in stdout
     assert [p.stat().st_mtime_ns for p in caches] == stamps
     assert (out / "online-nmeas2" / "table1.csv").read_text() == table
+    # --score-at full: the cached predictions upsampled to the ground truth's resolution
+    status, stdout, _ = _run([*args, "--score-at", "full"], capsys)
+    assert status == 0 and "0 scene run(s) predicted, 12 read from the cache" in stdout
+    cached = _cache(out, "synthetic", "s1", "online-nmeas2")
+    scene = load_scene(suite["root"] / "synthetic" / "s1")
+    full = [depth_metrics(d, scene.depth(int(i))) for d, i in zip(cached["depth"], cached["frame_index"])]
+    (row,) = [r for r in _read_csv(out / "online-nmeas2" / "scenes.csv") if r["scene"] == "s1"]
+    for m in METRIC_NAMES:
+        assert float(row[m]) == pytest.approx(np.mean([f[m] for f in full]), rel=1e-9)
+    assert (out / "online-nmeas2" / "table1.csv").read_text() != table
+    status, stdout, _ = _run(args, capsys)
+    assert status == 0 and (out / "online-nmeas2" / "table1.csv").read_text() == table
     # a damaged cache file is predicted again, never trusted
     (damaged,) = (out / "cache" / "synthetic" / "s2").glob("every-10-nmeas1-*.npz")
     damaged.write_bytes(b"not an npz")
@@ -324,6 +340,9 @@ def test_bad_input_is_reported_before_writing(suite, tmp_path, capsys, scene_fac
     status, _, err = _run([suite["root"], "--weights", weights, "--out", out, "--measurement-frames", "0", *COMMON],
                           capsys)
     assert status == 2 and "--measurement-frames" in err
+    status, _, err = _run([suite["root"], "--weights", weights, "--out", out, "--crop", "--score-at", "full",
+                           *COMMON], capsys)
+    assert status == 2 and "--crop" in err
     status, _, err = _run([suite["root"], "--weights", tmp_path / "none.safetensors", "--out", out, *COMMON], capsys)
     assert status == 2 and "none.safetensors" in err
     assert not out.exists()

@@ -54,6 +54,16 @@ ALL_COLUMN = "all"
 LOST_AFTER = 30
 """Consecutive frames without a pose after which tracking counts as lost (the official value)."""
 
+SCORE_AT: tuple[str, ...] = ("network", "full")
+"""Where keyframes are scored: ``network`` = ground truth cropped and nearest-resized to the network resolution (the
+official test scripts' ``apply_depth``, the paper's protocol); ``full`` = the prediction nearest-upsampled to the
+ground truth's resolution (as ``videomvs predict`` and ``videomvs evaluate`` do)."""
+
+SCORE_AT: tuple[str, ...] = ("network", "full")
+"""Where keyframes are scored: ``network`` = ground truth cropped and nearest-resized to the network resolution (the
+official test scripts' ``apply_depth``, the paper's protocol); ``full`` = the prediction nearest-upsampled to the
+ground truth's resolution (as ``videomvs predict`` / ``videomvs evaluate``)."""
+
 
 class SuiteError(VideomvsError):
     """The suite cannot run as asked (no scenes, a requested dataset missing, a prediction that cannot be scored)."""
@@ -283,8 +293,15 @@ class SuiteOptions:
     max_frames: int | None = None
     min_depth: float = 0.5
     max_depth: float | None = None
+    score_at: str = "network"
     recompute: bool = False
     progress: bool = True
+
+    def __post_init__(self) -> None:
+        if self.score_at not in SCORE_AT:
+            raise ConfigError(f"score_at must be one of {', '.join(SCORE_AT)}, got {self.score_at!r}")
+        if self.score_at == "full" and self.crop:
+            raise ConfigError("scoring at the full ground-truth resolution needs uncropped predictions (no --crop)")
 
 
 @dataclass
@@ -349,7 +366,9 @@ def load_cached(path: Path, key: dict[str, Any]) -> ScenePredictions | None:
     except Exception:  # a damaged cache file is recomputed, never trusted
         return None
     p = len(names)
-    if frame_index.shape != (p,) or depth.ndim != 3 or len(depth) != p or measurement.ndim != 2 or len(measurement) != p:
+    if frame_index.shape != (p,) or depth.ndim != 3 or len(depth) != p:
+        return None
+    if measurement.ndim != 2 or len(measurement) != p:
         return None
     return ScenePredictions(names, frame_index, depth, measurement, from_cache=True)
 
@@ -471,12 +490,25 @@ class SceneResult:
 
 
 def score_scene(plan: ScenePlan, preds: ScenePredictions, options: SuiteOptions) -> SceneResult:
-    """Score each predicted keyframe against the scene's ground truth (:func:`videomvs.metrics.depth_metrics`)."""
+    """Score each predicted keyframe against the scene's ground truth (:func:`videomvs.metrics.depth_metrics`).
+
+    With ``options.score_at == "network"`` the ground truth is first cropped and nearest-resized to the network
+    resolution (:meth:`videomvs.data.preprocess.Preprocessor.depth`), as the official evaluation; with ``"full"``
+    the prediction is nearest-upsampled to the ground truth instead.
+    """
+    from videomvs.data.preprocess import Preprocessor
+
+    scene = plan.scene
+    to_network = None
+    if options.score_at == "network":
+        to_network = Preprocessor(scene.K, scene.image_size, options.network_size, crop=options.crop).depth
     per_frame = []
     for name, index, depth_hw in zip(preds.names, preds.frame_index, preds.depth):
+        gt_hw = scene.depth(int(index))
+        if to_network is not None:
+            gt_hw = to_network(gt_hw)
         try:
-            metrics = depth_metrics(depth_hw, plan.scene.depth(int(index)), min_depth=options.min_depth,
-                                    max_depth=options.max_depth)
+            metrics = depth_metrics(depth_hw, gt_hw, min_depth=options.min_depth, max_depth=options.max_depth)
         except ValueError as exc:
             raise SuiteError(f"{plan.ref.label}, keyframe {name}: cannot be scored ({exc})") from None
         per_frame.append({"index": int(index), "name": name, **metrics})

@@ -54,6 +54,9 @@ class EvaluateSuiteConfig:
     """Ignore ground truth nearer than this (metres), 0.5 as the official evaluation."""
     max_depth: Annotated[float | None, tyro.conf.arg(metavar="X")] = None
     """Ignore ground truth farther than this (metres); no limit by default."""
+    score_at: Literal["network", "full"] = "network"
+    """Score at the network resolution (ground truth nearest-resized, as the official evaluation and the paper) or
+    at the full ground-truth resolution (prediction nearest-upsampled, as videomvs predict/evaluate)."""
     recompute: bool = False
     """Predict again even when cached predictions exist (they are replaced)."""
     threads: int | None = None
@@ -91,7 +94,8 @@ def run(cfg: EvaluateSuiteConfig) -> int:
     print(f"weights: {describe_weights(weights_path, meta)}")
     options = SuiteOptions(
         network_size=size, crop=cfg.crop, device=cfg.device, dtype=cfg.dtype, max_frames=cfg.max_frames,
-        min_depth=cfg.min_depth, max_depth=cfg.max_depth, recompute=cfg.recompute, progress=cfg.progress,
+        min_depth=cfg.min_depth, max_depth=cfg.max_depth, score_at=cfg.score_at, recompute=cfg.recompute,
+        progress=cfg.progress,
     )
     result = run_suite(cfg.root, cfg.out, weights_path=weights_path, network=network, settings=settings,
                        options=options, datasets=list(cfg.datasets) or None, cache_dir=cfg.cache)
