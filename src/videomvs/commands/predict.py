@@ -44,7 +44,8 @@ class PredictConfig:
     size: str = "320x256"
     """Network input WIDTHxHEIGHT (multiples of 32)."""
     crop: bool = False
-    """Centre-crop images to the network aspect ratio before resizing."""
+    """Centre-crop images to the network aspect ratio before resizing (depth PNGs and metrics then cover the
+    cropped region)."""
     max_frames: int | None = None
     """Only use the first N frames of the scene."""
     max_depth: float | None = None
@@ -165,7 +166,8 @@ def _predict_all(cfg, scene, predictor, index_lines, recording, out, predictions
                               progress=cfg.progress):
         predictions.append(pred)
         used_lines.append(" ".join([pred.name or str(pred.index)] + [n or "?" for n in pred.measurement_names]))
-        w, h = scene.image_size
+        cx, cy = predictor.preprocessor.crop_x, predictor.preprocessor.crop_y
+        w, h = scene.image_size[0] - 2 * cx, scene.image_size[1] - 2 * cy  # the (cropped) region the network saw
         depth_full = cv2.resize(pred.depth_hw, (w, h), interpolation=cv2.INTER_NEAREST)
         mm = np.clip(np.round(depth_full * 1000.0), 0, 65535).astype(np.uint16)
         stem = Path(pred.name or f"{pred.index:05d}").stem
@@ -178,6 +180,12 @@ def _predict_all(cfg, scene, predictor, index_lines, recording, out, predictions
             gt = scene.depth(pred.index) if scene.has_depth else None
             log_frame(recording, pred.index, pred.name or "", scene.image(pred.index), pred.depth_hw,
                       predictor.network_K, pred.world_T_cam, gt_depth_hw=gt)
+
+
+def _crop(image, crop_x: int, crop_y: int):
+    """The centre region kept by ``--crop`` (the whole image without it)."""
+    h, w = image.shape[:2]
+    return image[crop_y:h - crop_y, crop_x:w - crop_x]
 
 
 def _finish(cfg, scene, predictor, index_lines, recording, out, predictions, used_lines, elapsed, size,
@@ -219,7 +227,8 @@ def _finish(cfg, scene, predictor, index_lines, recording, out, predictions, use
     print(f"{len(predictions)} keyframes predicted in {elapsed:.1f} s ({ms:.0f} ms per keyframe incl. I/O)"
           + (f"; {lost_seen} tracking losses in the index file" if lost_seen else ""))
     if scene.has_depth and predictions:
-        gts = [scene.depth(p.index) for p in predictions]
+        cx, cy = predictor.preprocessor.crop_x, predictor.preprocessor.crop_y
+        gts = [_crop(scene.depth(p.index), cx, cy) for p in predictions]
         result = evaluate_predictions(list(depth), gts, names=list(names), max_depth=cfg.max_depth)
         write_json_atomic(out / "metrics.json", _json_safe(result))
         print(format_table(result["mean"]))
