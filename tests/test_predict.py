@@ -114,3 +114,27 @@ def test_predict_rejects_bad_input_before_writing(weights, tmp_path):
     proc = _predict([HOLOLENS, "--out", out, "--weights", weights["pair"], "--size", "300x256"], check=False)
     assert proc.returncode == 2 and "multiples of 32" in proc.stderr
     assert not out.exists()
+
+
+def test_crop_predictions_are_scored_on_the_cropped_region(tmp_path):
+    import torch
+
+    from videomvs.models import build_network
+    from videomvs.weights import save_weights
+
+    torch.manual_seed(0)
+    w = save_weights(build_network("pair", hyper_channels=4, n_planes=8), tmp_path / "w.safetensors",
+                     provenance={"source": "test"})
+    out = tmp_path / "crop"
+    _predict([HOLOLENS, "--out", out, "--weights", w, "--max-frames", 12, "--crop"])
+    import cv2
+
+    pred = _load(out)
+    np.testing.assert_array_equal(pred["crop_xy"], [45, 0])  # 540×360 → aspect 1.25 → 450 wide
+    first = cv2.imread(str(out / "depth" / f"{pred['names'][0][:-4]}.png"), cv2.IMREAD_UNCHANGED)
+    assert first.shape == (360, 450)
+    by_predict = json.loads((out / "metrics.json").read_text())
+    proc = subprocess.run(VIDEOMVS + ["evaluate", str(out), str(HOLOLENS)], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    by_evaluate = json.loads((out / "metrics.json").read_text())
+    assert by_evaluate["mean"] == pytest.approx(by_predict["mean"], rel=1e-9)

@@ -73,6 +73,17 @@ def load_predictions(path: Path) -> tuple[list[str], Any]:
     return names, depth.astype(np.float32, copy=False)
 
 
+def _crop_xy(path: Path) -> tuple[int, int]:
+    """The ``crop_xy`` that ``videomvs predict --crop`` stored (0, 0 when absent)."""
+    import numpy as np
+
+    with np.load(path, allow_pickle=False) as data:
+        if "crop_xy" not in data.files:
+            return 0, 0
+        crop = data["crop_xy"]
+    return int(crop[0]), int(crop[1])
+
+
 def evaluate_directory(
     pred_dir: Path, scene_dir: Path, *, min_depth: float = 0.5, max_depth: Annotated[float | None, tyro.conf.arg(metavar="X")] = None
 ) -> dict[str, Any]:
@@ -99,6 +110,9 @@ def evaluate_directory(
         )
     assert scene.depth_paths is not None
     gts = [read_depth_m(scene.depth_paths[index[n]]) for n in names]
+    crop_x, crop_y = _crop_xy(Path(pred_dir) / PREDICTIONS_FILE)
+    if crop_x or crop_y:  # predictions made with --crop cover the centre region only
+        gts = [g[crop_y:g.shape[0] - crop_y, crop_x:g.shape[1] - crop_x] for g in gts]
     try:
         return evaluate_predictions(
             list(depth), gts, names=names, min_depth=min_depth, max_depth=max_depth, progress=True

@@ -213,6 +213,7 @@ def _finish(cfg, scene, predictor, index_lines, recording, out, predictions, use
         K=predictor.network_K.astype(np.float32),
         world_T_cam=np.stack([p.world_T_cam for p in predictions]) if predictions else np.zeros((0, 4, 4)),
         frame_index=np.array([p.index for p in predictions], dtype=np.int64),
+        crop_xy=np.array([predictor.preprocessor.crop_x, predictor.preprocessor.crop_y], dtype=np.int64),
         measurement_index=np.array(
             [p.measurement_indices + [-1] * (cfg.measurement_frames - len(p.measurement_indices)) for p in predictions],
             dtype=np.int64,
