@@ -350,10 +350,16 @@ def test_textures_tile_and_sampler_wraps():
     r = Renderer(geometry, K_TEST, W, H)
     tex = torch.tensor([1, 1, 1, 0])
     x, y = torch.tensor([3.0, 3.0 + 16, 3.0 - 32, 5.0]), torch.tensor([7.0, 7.0 - 16, 7.0 + 48, 2.0])
-    rgb = r.sample_texture(tex, x, y, torch.zeros(4)).numpy()
+    rgb = r.sample_texture(tex, x, y, torch.zeros(4)).numpy().T
     t1 = geometry.textures[1][7, 3]
-    np.testing.assert_allclose(rgb[:3], np.broadcast_to(t1, (3, 3)), atol=1e-3)  # float16 storage
-    np.testing.assert_allclose(rgb[3], geometry.textures[0][2, 5], atol=1e-3)
+    np.testing.assert_allclose(rgb[:3], np.broadcast_to(t1, (3, 3)), atol=1e-5)
+    np.testing.assert_allclose(rgb[3], geometry.textures[0][2, 5], atol=1e-5)
+    # half way between the last and the first column: the mean of the two (wrap-around interpolation)
+    mid = r.sample_texture(torch.tensor([1]), torch.tensor([15.5]), torch.tensor([4.0]), torch.zeros(1)).numpy()[:, 0]
+    np.testing.assert_allclose(mid, 0.5 * (geometry.textures[1][4, 15] + geometry.textures[1][4, 0]), atol=1e-5)
+    # level 1 at the centre of a level-1 texel is the 2x2 mean of level 0
+    lv1 = r.sample_texture(torch.tensor([0]), torch.tensor([4.5]), torch.tensor([2.5]), torch.ones(1)).numpy()[:, 0]
+    np.testing.assert_allclose(lv1, geometry.textures[0][2:4, 4:6].mean(axis=(0, 1)), atol=1e-5)
 
 
 def test_config_errors():

@@ -45,6 +45,7 @@ T_EPS = 1e-4
 #: Largest number of objects a scene may hold (the z-buffer key keeps the index in 8 bits; 0 is the room).
 MAX_OBJECTS = 255
 _MISS = 1e30
+_TINY = 1e-30  # keeps sqrt arguments away from 0, for which CPU sqrt takes a ~50x slower path
 _ID_BITS = 0xFF
 # texel offsets (u, v) per face axis and side that make the faces of one box (or a shared wall texture) differ:
 # offset = A + B·side, side = ±1
@@ -138,10 +139,10 @@ class Renderer:
         self._corners = (np.stack([o.corners() for o in geometry.objects]) if geometry.objects
                          else np.zeros((0, 8, 3)))
         self._build_atlas(geometry.textures)
-        self._texture_cache: dict[int, torch.Tensor] = {}
 
     # ----------------------------------------------------------------------------------------------------------
-    # textures
+    # textures: every mip level of every texture is a tile of one 2-D atlas, with a 1-texel border copied from
+    # the opposite side, so that one bilinear ``grid_sample`` per level wraps around correctly
     def _build_atlas(self, textures: list[np.ndarray]) -> None:
         if not textures:
             raise ValueError("the scene has no textures")
@@ -150,54 +151,30 @@ class Renderer:
             if t.shape != (size, size, 3):
                 raise ValueError(f"texture {i} has shape {t.shape}, expected ({size}, {size}, 3)")
         pyramids = [mipmaps(t) for t in textures]
-        n_levels = len(pyramids[0])
-        flats, offsets, sizes = [], [], []
-        offset = 0
-        for level in range(n_levels):
-            stack = np.stack([p[level] for p in pyramids])  # (S, T_l, T_l, 3)
-            rgba = np.zeros(stack.shape[:3] + (4,), dtype=np.float16)
-            rgba[..., :3] = stack
-            flats.append(rgba.reshape(-1, 4))
-            offsets.append(offset)
-            sizes.append(stack.shape[1])
-            offset += flats[-1].shape[0]
-        # one texel = 4 float16 = 8 bytes, gathered as one int64
-        atlas = torch.from_numpy(np.ascontiguousarray(np.concatenate(flats)))
-        self._atlas = atlas.view(torch.int64).view(-1).to(self.device)
-        n = n_levels
-        nxt = [min(lv + 1, n - 1) for lv in range(n)]
+        n_tex, n_levels = len(textures), len(pyramids[0])
+        cols = int(math.ceil(math.sqrt(n_tex)))
+        rows = int(math.ceil(n_tex / cols))
+        level_top, top = [], 0
+        for lv in range(n_levels):
+            level_top.append(top)
+            top += rows * (pyramids[0][lv].shape[0] + 2)
+        atlas = np.zeros((top, cols * (size + 2), 3), dtype=np.float32)
+        origin = np.zeros((2, n_levels, n_tex), dtype=np.float32)  # (x, y) of texel (0, 0) of each tile
+        for s_idx, pyramid in enumerate(pyramids):
+            r, c = divmod(s_idx, cols)
+            for lv, tile in enumerate(pyramid):
+                n = tile.shape[0] + 2
+                y0, x0 = level_top[lv] + r * n, c * n
+                atlas[y0:y0 + n, x0:x0 + n] = np.pad(tile, ((1, 1), (1, 1), (0, 0)), mode="wrap")
+                origin[:, lv, s_idx] = (x0 + 1, y0 + 1)
         dev = self.device
-        self._lv_size = torch.tensor([sizes, [sizes[j] for j in nxt]], dtype=torch.int64, device=dev)
-        self._lv_offset = torch.tensor([offsets, [offsets[j] for j in nxt]], dtype=torch.int64, device=dev)
-        scales = [2.0 ** -lv for lv in range(n)]
-        self._lv_scale = torch.tensor([scales, [scales[j] for j in nxt]], dtype=torch.float32, device=dev)
-        self._n_levels = n_levels
-
-    def _bilinear(self, which: int, l0: torch.Tensor, tex: torch.Tensor, x: torch.Tensor,
-                  y: torch.Tensor) -> torch.Tensor:
-        """Bilinear lookup at level ``l0`` (which=0) or ``min(l0 + 1, L − 1)`` (which=1) → (P, 4) float32."""
-        size = torch.index_select(self._lv_size[which], 0, l0)
-        scale = torch.index_select(self._lv_scale[which], 0, l0)
-        base = torch.index_select(self._lv_offset[which], 0, l0) + tex * size * size
-        mask = size - 1
-        bias = 0.5 * scale - 0.5  # level-0 texel centres at integers → level-l coordinates
-        xl = torch.addcmul(bias, x, scale)
-        yl = torch.addcmul(bias, y, scale)
-        x0f, y0f = torch.floor(xl), torch.floor(yl)
-        wx, wy = (xl - x0f).unsqueeze(1), (yl - y0f).unsqueeze(1)
-        x0 = x0f.long()
-        y0 = y0f.long()
-        x1 = (x0 + 1) & mask
-        x0 = x0 & mask  # power-of-two sizes: & wraps negative coordinates too
-        row0 = base + (y0 & mask) * size
-        row1 = base + ((y0 + 1) & mask) * size
-
-        def tap(index: torch.Tensor) -> torch.Tensor:
-            return torch.index_select(self._atlas, 0, index).view(torch.float16).view(-1, 4).float()
-
-        top = torch.lerp(tap(row0 + x0), tap(row0 + x1), wx)
-        bottom = torch.lerp(tap(row1 + x0), tap(row1 + x1), wx)
-        return torch.lerp(top, bottom, wy)
+        self._atlas = torch.from_numpy(np.ascontiguousarray(atlas.transpose(2, 0, 1)))[None].to(dev)  # 1,3,H,W
+        self._atlas_scale = (2.0 / (atlas.shape[1] - 1), 2.0 / (atlas.shape[0] - 1))
+        self._origin = torch.from_numpy(origin.reshape(2, -1)).to(dev)  # index: level · n_tex + tex
+        self._n_tex, self._n_levels = n_tex, n_levels
+        sizes = [float(p.shape[0]) for p in pyramids[0]]
+        self._lv_size = torch.tensor(sizes, dtype=torch.float32, device=dev)
+        self._lv_scale = torch.tensor([2.0 ** -lv for lv in range(n_levels)], dtype=torch.float32, device=dev)
 
     def sample_texture(self, tex: torch.Tensor, x: torch.Tensor, y: torch.Tensor,
                        level: torch.Tensor) -> torch.Tensor:
@@ -208,14 +185,29 @@ class Renderer:
             x, y: (P,) float32 level-0 texel coordinates (texel centres at integers), any range (wraps).
             level: (P,) float32 mip level ≥ 0 (log2 of the footprint in texels).
         Returns:
-            (P, 3) float32 RGB.
+            (3, P) float32 RGB.
         """
         level = level.clamp(0.0, self._n_levels - 1.0)
         l0f = torch.floor(level)
-        frac = (level - l0f).unsqueeze(1)
         l0 = l0f.long()
-        rgba = torch.lerp(self._bilinear(0, l0, tex, x, y), self._bilinear(1, l0, tex, x, y), frac)
-        return rgba[:, :3]
+        l1 = torch.clamp(l0 + 1, max=self._n_levels - 1)
+        return torch.lerp(self._bilinear(l0, tex, x, y), self._bilinear(l1, tex, x, y), level - l0f)
+
+    def _bilinear(self, lv: torch.Tensor, tex: torch.Tensor, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        """Bilinear lookup at mip levels ``lv`` (P,) int64 → (3, P)."""
+        scale = torch.index_select(self._lv_scale, 0, lv)
+        size = torch.index_select(self._lv_size, 0, lv)
+        flat = lv * self._n_tex + tex
+        bias = 0.5 * scale - 0.5  # level-0 texel centres at integers → level-l coordinates
+        grid = []
+        for axis, coord in enumerate((x, y)):
+            c = torch.addcmul(bias, coord, scale)
+            c = c - size * torch.floor(c / size)  # wrap into [0, T_l)
+            c = c + torch.index_select(self._origin[axis], 0, flat)  # atlas pixel coordinate
+            grid.append(c * self._atlas_scale[axis] - 1.0)
+        grid_t = torch.stack(grid, dim=-1).view(1, 1, -1, 2)
+        return torch.nn.functional.grid_sample(self._atlas, grid_t, mode="bilinear", padding_mode="border",
+                                               align_corners=True)[0, :, 0]
 
     # ----------------------------------------------------------------------------------------------------------
     # pass 1: ray parameter of one primitive over a block of rays (NaN or ±inf = miss)
@@ -246,7 +238,7 @@ class Renderer:
         half_b = dx * ox + dy * oy + dz * oz
         c = ox * ox + oy * oy + oz * oz - s.radius * s.radius
         disc = half_b * half_b - a * c  # < 0 where the ray misses
-        t = (-half_b - torch.sqrt(torch.relu(disc))) / a
+        t = (-half_b - torch.sqrt(torch.relu(disc) + _TINY)) / a
         return t + _miss_unless(torch.minimum(disc, t - T_EPS))
 
     @staticmethod
@@ -256,7 +248,7 @@ class Renderer:
         half_b = dx * ox + dy * oy
         c = ox * ox + oy * oy - cy.radius * cy.radius
         disc = half_b * half_b - a * c  # < 0 where the infinite cylinder is missed
-        root = torch.sqrt(torch.relu(disc))
+        root = torch.sqrt(torch.relu(disc) + _TINY)
         inv_a = torch.reciprocal(a)
         t_in, t_out = (-half_b - root) * inv_a, (-half_b + root) * inv_a
         iz = inv[2]
@@ -469,10 +461,10 @@ class Renderer:
         cos = (torch.abs(n_dot_d) / ray_len).clamp(min=0.05)
         footprint = t_s * ray_len * torch.rsqrt(cos) / (attr[6] * self._focal)
         level = torch.log2(footprint.clamp(min=1.0))
-        albedo = self.sample_texture(attr[5].long(), attr[3], attr[4], level)  # (P, 3)
+        albedo = self.sample_texture(attr[5].long(), attr[3], attr[4], level)  # (3, P)
 
         field = self.geometry.albedo_field
-        albedo_c = [albedo[:, c] for c in range(3)]
+        albedo_c = [albedo[c] for c in range(3)]
         if field.wave:
             modulation = [1.0, 1.0, 1.0]
             for k_vec, phase, amp in zip(field.wave, field.phase, field.amplitude):
@@ -499,8 +491,8 @@ class Renderer:
             shade = self.geometry.ambient[c]
             for light, e in irradiance:
                 shade = shade + (light.intensity * light.color[c]) * e
-            channel_s = albedo_c[c] * torch.sqrt(torch.relu(shade) if torch.is_tensor(shade) else
-                                                 torch.full_like(t_s, max(shade, 0.0)))
+            channel_s = albedo_c[c] * (torch.sqrt(torch.relu(shade) + _TINY) if torch.is_tensor(shade)
+                                       else math.sqrt(max(shade, 0.0)))
             image[..., c] = torch.index_select(channel_s, 0, inv_order).view(self.height, self.width)
         return RenderOutput(depth_flat.view(self.height, self.width), image,
                             prim.view(self.height, self.width))
