@@ -163,13 +163,16 @@ def generate_trajectory(rng: np.random.Generator, free: FreeSpace, targets: np.n
     if n_frames < 1:
         raise ValueError(f"n_frames must be ≥ 1, got {n_frames}")
     length = n_frames / fps * speed_range[1] * 1.05 + 1.0
-    path = None
-    for _ in range(30):
+    path, best = None, -1.0
+    for _ in range(30):  # the smoothed path may cut a corner too close: try again, keep the best
         way = _waypoints(rng, free, length)
         if way is None:
             continue
-        path = _chaikin(way)
-        if (free.at(path[:, :2]) >= PATH_CLEARANCE).all():
+        smooth = _chaikin(way)
+        clearance = float(free.at(smooth[:, :2]).min())
+        if clearance > best:
+            path, best = smooth, clearance
+        if best >= PATH_CLEARANCE:
             break
     if path is None:
         raise RuntimeError("no free space for the camera in this room")
