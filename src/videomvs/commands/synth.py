@@ -36,6 +36,9 @@ class SynthConfig:
     """Largest per-frame Gaussian blur in pixels (0 = sharp)."""
     device: str = "cpu"
     """Torch device to render on, e.g. cpu or cuda."""
+    cpu_threads: int | None = 1
+    """Torch threads while rendering on the CPU (None = torch's default); one thread stays fast when other jobs
+    share the cores."""
     overwrite: bool = False
     """Replace an existing output folder (only once the new scene is complete)."""
     progress: bool = True
@@ -57,6 +60,8 @@ def run(config: SynthConfig) -> int:
     from videomvs.synthetic import SyntheticConfig, write_scene
 
     width, height = parse_size(config.size)
+    if config.cpu_threads is not None and config.cpu_threads < 1:
+        raise ConfigError(f"--cpu-threads must be ≥ 1 (or None), got {config.cpu_threads}")
     if config.device.startswith("cuda") and not torch.cuda.is_available():
         raise ConfigError(f"--device {config.device}: CUDA is not available in this torch build / machine")
     try:
@@ -69,7 +74,7 @@ def run(config: SynthConfig) -> int:
                                 blur_sigma=config.blur_sigma)
     start = time.perf_counter()
     out = write_scene(synthetic, config.out, progress=config.progress, device=config.device,
-                      overwrite=config.overwrite)
+                      overwrite=config.overwrite, cpu_threads=config.cpu_threads)
     elapsed = time.perf_counter() - start
     print(f"wrote {config.frames} frames ({width}x{height}) to {out} in {elapsed:.1f} s")
     return 0

@@ -121,6 +121,8 @@ class Renderer:
             raise ValueError(f"K_33 must be a (3, 3) zero-skew pinhole matrix, got {K_33!r}")
         if width < 1 or height < 1:
             raise ValueError(f"image size must be positive, got {width}x{height}")
+        if cpu_threads is not None and cpu_threads < 1:
+            raise ValueError(f"cpu_threads must be ≥ 1 or None, got {cpu_threads}")
         if len(geometry.objects) > MAX_OBJECTS:
             raise ValueError(f"at most {MAX_OBJECTS} objects, got {len(geometry.objects)}")
         for obj in geometry.objects:
@@ -199,15 +201,14 @@ class Renderer:
         size = torch.index_select(self._lv_size, 0, lv)
         flat = lv * self._n_tex + tex
         bias = 0.5 * scale - 0.5  # level-0 texel centres at integers → level-l coordinates
-        grid = []
+        grid = torch.empty((x.shape[0], 2), dtype=torch.float32, device=x.device)
         for axis, coord in enumerate((x, y)):
             c = torch.addcmul(bias, coord, scale)
             c = c - size * torch.floor(c / size)  # wrap into [0, T_l)
             c = c + torch.index_select(self._origin[axis], 0, flat)  # atlas pixel coordinate
-            grid.append(c * self._atlas_scale[axis] - 1.0)
-        grid_t = torch.stack(grid, dim=-1).view(1, 1, -1, 2)
-        return torch.nn.functional.grid_sample(self._atlas, grid_t, mode="bilinear", padding_mode="border",
-                                               align_corners=True)[0, :, 0]
+            grid[:, axis] = c * self._atlas_scale[axis] - 1.0  # (faster than torch.stack(..., dim=-1))
+        return torch.nn.functional.grid_sample(self._atlas, grid.view(1, 1, -1, 2), mode="bilinear",
+                                               padding_mode="border", align_corners=True)[0, :, 0]
 
     # ----------------------------------------------------------------------------------------------------------
     # pass 1: ray parameter of one primitive over a block of rays (NaN or ±inf = miss)

@@ -51,7 +51,7 @@ def rows_text(rows_2d: np.ndarray) -> str:
 
 
 def write_scene(config: SyntheticConfig, out_dir: str | os.PathLike, *, progress: bool = True,
-                device: str | torch.device = "cpu", overwrite: bool = False) -> Path:
+                device: str | torch.device = "cpu", overwrite: bool = False, cpu_threads: int | None = 1) -> Path:
     """Generate the scene of ``config`` and write it to ``out_dir``.
 
     Args:
@@ -60,6 +60,8 @@ def write_scene(config: SyntheticConfig, out_dir: str | os.PathLike, *, progress
         progress: show a tqdm progress bar.
         device: torch device to render on.
         overwrite: replace an existing ``out_dir`` (only after the new scene is complete).
+        cpu_threads: torch threads while rendering on the CPU (None = torch's setting), see
+            :func:`videomvs.synthetic.render.limit_cpu_threads`.
     Returns:
         The written folder.
     Raises:
@@ -71,7 +73,7 @@ def write_scene(config: SyntheticConfig, out_dir: str | os.PathLike, *, progress
         raise ConfigError(f"output {out} {what}")
     config.validate()
     out.parent.mkdir(parents=True, exist_ok=True)
-    scene = SyntheticScene(config, device=device)
+    scene = SyntheticScene(config, device=device, cpu_threads=cpu_threads)
     tmp = Path(tempfile.mkdtemp(prefix=f"{out.name}.tmp-", dir=out.parent))
     try:
         for frame in tqdm(scene.frames(), total=len(scene), desc=f"synth {out.name}", unit="frame",
