@@ -21,7 +21,7 @@ import torch
 from torch import nn
 
 from videomvs import geometry
-from videomvs.models.convlstm import LayerNormConvLSTMCell
+from videomvs.models.convlstm import LSTM_VARIANTS, build_cell
 from videomvs.models.decoder import CostVolumeDecoder, DepthOutput
 from videomvs.models.encoder import CostVolumeEncoder
 from videomvs.models.fpn import FeaturePyramid
@@ -49,6 +49,25 @@ class ArchConfig:
     align_corners=True). Keep True for the official weights and the project's own."""
     zbuffer_keep: Literal["farthest", "nearest"] = "farthest"
     """Collision rule of the depth-hypothesis z-buffer (fusion only): the official code keeps the farthest point."""
+    fusion: Literal["warped", "naive"] = "warped"
+    """Hidden-state propagation (fusion only; ``docs/ablations.md``): ``warped`` warps the previous hidden state into
+    the current view with the projected previous depth (paper eq. 3, the paper's method); ``naive`` feeds it to the
+    cell unwarped, without any depth hypothesis (paper eq. 2, "fusion without warping")."""
+    cell: Literal["lstm", "gru"] = "lstm"
+    """Recurrent cell at the bottleneck (fusion only): ``lstm`` = ConvLSTM (paper eq. 1 for ``lstm_variant`` 5);
+    ``gru`` = the supplementary's layer-normalised ConvGRU (no cell state: ``FusionState.cell`` holds zeros)."""
+    lstm_variant: Literal[1, 2, 3, 4, 5] = 5
+    """ConvLSTM activation/normalisation configuration of the supplementary's study (fusion with ``cell=lstm``
+    only): 1 ELU, no norm; 2 standard tanh; 3 tanh scaled by a learnable alpha; 4 ELU + layer norm on all four gates
+    and the cell state; 5 as 4 without the layer norms before the sigmoids (paper eq. 1, the official cell)."""
+
+    def __post_init__(self) -> None:
+        if self.fusion not in ("warped", "naive"):
+            raise ValueError(f"fusion must be 'warped' or 'naive', got {self.fusion!r}")
+        if self.cell not in ("lstm", "gru"):
+            raise ValueError(f"cell must be 'lstm' or 'gru', got {self.cell!r}")
+        if type(self.lstm_variant) is not int or self.lstm_variant not in LSTM_VARIANTS:
+            raise ValueError(f"lstm_variant must be one of {sorted(LSTM_VARIANTS)}, got {self.lstm_variant!r}")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -185,7 +204,10 @@ class PairNet(nn.Module):
 class FusionNet(PairNet):
     """DeepVideoMVS fusion network: :class:`PairNet` plus the ConvLSTM at the bottleneck.
 
-    Args: the fields of :class:`ArchConfig` (keyword arguments), defaults as the paper.
+    Args: the fields of :class:`ArchConfig` (keyword arguments), defaults as the paper. The ablation fields
+    ``fusion`` (warped / naive), ``cell`` (lstm / gru) and ``lstm_variant`` (1 … 5) select the paper's and the
+    supplementary's alternatives (``docs/ablations.md``); with the defaults the state-dict keys are the official
+    importer's (``cell.conv.weight``).
     """
 
     network_name = "fusion"
@@ -193,7 +215,7 @@ class FusionNet(PairNet):
     def __init__(self, **arch: object) -> None:
         super().__init__(**arch)
         c = 16 * self.arch.hyper_channels
-        self.cell = LayerNormConvLSTMCell(c, c, 3)
+        self.cell = build_cell(self.arch.cell, c, c, 3, lstm_variant=self.arch.lstm_variant)
 
     def depth_hypothesis(
         self, state: FusionState, world_T_cur: torch.Tensor, K_full_b33: torch.Tensor, image_hw: tuple[int, int]
@@ -231,7 +253,10 @@ class FusionNet(PairNet):
         image_hw: tuple[int, int],
         depth_hypothesis: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
-        """One ConvLSTM step: warp the previous hidden state into the current view and update the cell.
+        """One recurrent step: warp the previous hidden state into the current view and update the cell.
+
+        With ``arch.fusion == "naive"`` the previous hidden state is used as it is: no depth hypothesis is made,
+        ``depth_hypothesis`` is ignored and the previous depth and pose in ``state`` play no part.
 
         Args:
             bottom: (B, 16h, H/32, W/32) encoder bottleneck.
@@ -245,6 +270,8 @@ class FusionNet(PairNet):
         extras: dict[str, torch.Tensor] = {}
         if state is None:
             hidden, cell = self.cell.initial_state(bottom)
+        elif self.arch.fusion == "naive":
+            hidden, cell = state.hidden, state.cell
         else:
             if depth_hypothesis is None:
                 half, depth_hypothesis = self.depth_hypothesis(state, world_T_cur, K_full_b33, image_hw)
