@@ -13,10 +13,10 @@ world-space albedo field and shaded with ambient plus point/directional lights (
 gamma 2.
 
 Implementation notes (speed on CPU): misses are NaN, never branches: conditions ``x > 0, y > 0`` enter as
-``+ 0 / relu(min(x, y))``, which is NaN exactly where one fails; the z-buffer stores float64 keys whose low bits hold the
-primitive index (a float32 depth converted to float64 has 29 zero low mantissa bits, so the key orders exactly
-like the depth and loses nothing); faces of boxes, cylinders and the room are told apart with ``floor`` of the
-normalised coordinates, not with comparisons. Conventions: ``docs/conventions.md``.
+``+ 0 · (1 / relu(min(x, y)))``, which is NaN exactly where one fails; the z-buffer stores float64 keys whose
+low bits hold the primitive index (a float32 depth converted to float64 has 29 zero low mantissa bits, so the
+key orders exactly like the depth and loses nothing); faces of boxes, cylinders and the room are told apart
+with ``floor`` of the normalised coordinates, not with comparisons. Conventions: ``docs/conventions.md``.
 """
 
 from __future__ import annotations

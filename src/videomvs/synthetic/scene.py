@@ -433,7 +433,8 @@ def _lights(rng: np.random.Generator, size: Vec3) -> tuple[list[Light], Vec3]:
     return lights, ambient
 
 
-def generate_scene(rng: np.random.Generator, *, n_objects: int | None = None, texture_size: int = 256) -> GeneratedScene:
+def generate_scene(rng: np.random.Generator, *, n_objects: int | None = None,
+                   texture_size: int = 256) -> GeneratedScene:
     """A random furnished room.
 
     Room sides are drawn in :data:`ROOM_SIDE_RANGE`, height in :data:`ROOM_HEIGHT_RANGE`. Objects: furniture
