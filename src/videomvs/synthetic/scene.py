@@ -52,8 +52,7 @@ class Box:
 
     def corners(self) -> np.ndarray:
         """(8, 3) world corners."""
-        signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=np.float64)
-        local = signs * np.asarray(self.half_size)
+        local = _aabb_corners(np.zeros(3), np.asarray(self.half_size))
         c, s = math.cos(self.yaw), math.sin(self.yaw)
         rot = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
         return local @ rot.T + np.asarray(self.center)
