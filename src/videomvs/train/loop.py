@@ -1,0 +1,756 @@
+"""The trainer: stages, optimiser steps, checkpoints and bit-exact resume, validation, TensorBoard, DDP, AMP.
+
+:func:`train` runs a :class:`~videomvs.train.config.PairTrainConfig` or
+:class:`~videomvs.train.config.FusionTrainConfig` into its run folder::
+
+    RUN/config.json            the resolved configuration (and architecture, stages, world size)
+    RUN/checkpoints/step_*.pt  numbered checkpoints (the newest --keep-checkpoints are kept)
+    RUN/checkpoints/best_<stage>.pt   the best validated weights of each stage
+    RUN/metrics.jsonl          one JSON line per logged step and per validation
+    RUN/tb/                    TensorBoard scalars and preview images
+    RUN/replicas.json          under torchrun: every process's parameter checksum at the end
+
+Started under ``torchrun --nproc_per_node=K`` (``WORLD_SIZE`` > 1 in the environment) it trains with
+:class:`~torch.nn.parallel.DistributedDataParallel` (gloo on CPU, nccl on CUDA); each process loads its own share
+of every epoch and rank 0 writes all files. A resumed run continues bit for bit (same world size and device):
+the data order is a pure function of the seed and the step, each sample's augmentation of (seed, epoch, index),
+and the checkpoint restores the model, optimiser, loss scaler and RNG states.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import signal
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from videomvs.errors import ConfigError, MissingDependencyError, VideomvsError
+from videomvs.io_utils import write_json_atomic, write_text_atomic
+from videomvs.models import PairNet, build_network
+from videomvs.train import checkpoint as ckpt_io
+from videomvs.train.config import (
+    RESUME_MUTABLE,
+    FusionTrainConfig,
+    PairTrainConfig,
+    config_differences,
+    config_from_dict,
+    config_to_dict,
+)
+from videomvs.train.data import (
+    Augmentation,
+    StreamBatchSampler,
+    TrainingDataset,
+    build_sources,
+    crawl_samples,
+    denormalize_image,
+    evenly_spaced,
+    worker_init,
+)
+from videomvs.train.objectives import make_objective
+from videomvs.train.stages import (
+    Stage,
+    apply_stage,
+    locate_step,
+    make_optimizer,
+    set_train_mode,
+    stage_start,
+    stages_for,
+    trainable_count,
+)
+
+AnyTrainConfig = PairTrainConfig | FusionTrainConfig
+
+
+class TrainingError(VideomvsError):
+    """Training cannot go on (e.g. the loss became non-finite)."""
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# distributed set-up
+
+
+@dataclass(frozen=True)
+class DistInfo:
+    """Process group facts: ``rank``, ``world_size``, ``local_rank``; ``enabled`` when there are several processes."""
+
+    rank: int = 0
+    world_size: int = 1
+    local_rank: int = 0
+
+    @property
+    def enabled(self) -> bool:
+        return self.world_size > 1
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+
+def init_distributed(device_kind: str) -> DistInfo:
+    """Join the process group torchrun describes (``WORLD_SIZE``, ``RANK``, ``LOCAL_RANK``); single process otherwise."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return DistInfo()
+    import torch.distributed as dist
+
+    rank = int(os.environ["RANK"])
+    local_rank = int(os.environ.get("LOCAL_RANK", rank))
+    if not dist.is_initialized():
+        backend = "nccl" if device_kind == "cuda" else "gloo"
+        if device_kind == "cuda":
+            torch.cuda.set_device(local_rank)
+        dist.init_process_group(backend=backend)
+    return DistInfo(rank=rank, world_size=world, local_rank=local_rank)
+
+
+def _all_reduce_max(values: list[float], dist_info: DistInfo, device: torch.device) -> list[float]:
+    if not dist_info.enabled:
+        return values
+    import torch.distributed as dist
+
+    t = torch.tensor(values, dtype=torch.float64, device=device)
+    dist.all_reduce(t, op=dist.ReduceOp.MAX)
+    return t.tolist()
+
+
+def _all_reduce_mean(values: list[float], dist_info: DistInfo, device: torch.device) -> list[float]:
+    if not dist_info.enabled:
+        return values
+    import torch.distributed as dist
+
+    t = torch.tensor(values, dtype=torch.float64, device=device)
+    dist.all_reduce(t, op=dist.ReduceOp.SUM)
+    return (t / dist_info.world_size).tolist()
+
+
+def _barrier(dist_info: DistInfo) -> None:
+    if dist_info.enabled:
+        import torch.distributed as dist
+
+        dist.barrier()
+
+
+def _gather_objects(obj: Any, dist_info: DistInfo) -> list[Any]:
+    if not dist_info.enabled:
+        return [obj]
+    import torch.distributed as dist
+
+    out: list[Any] = [None] * dist_info.world_size
+    dist.all_gather_object(out, obj)
+    return out
+
+
+def parameter_checksum(model: torch.nn.Module) -> str:
+    """SHA-256 of every parameter (names, shapes and bytes), for comparing replicas bit for bit.
+
+    Buffers (BatchNorm statistics) are left out: under DDP each process updates them with its own batch during
+    the forward pass, and rank 0's are broadcast at the start of the next one (rank 0's are the ones saved).
+    """
+    h = hashlib.sha256()
+    for name, t in sorted(model.named_parameters()):
+        h.update(name.encode())
+        h.update(str(tuple(t.shape)).encode())
+        h.update(t.detach().to("cpu").contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# device and precision
+
+
+def resolve_device(kind: str, dist_info: DistInfo) -> torch.device:
+    """``auto`` → CUDA when available; under torchrun on CUDA the GPU of ``LOCAL_RANK``."""
+    if kind == "auto":
+        kind = "cuda" if torch.cuda.is_available() else "cpu"
+    if kind == "cuda":
+        if not torch.cuda.is_available():
+            raise ConfigError("--device cuda was requested but torch sees no CUDA device")
+        return torch.device("cuda", dist_info.local_rank if dist_info.enabled else torch.cuda.current_device())
+    return torch.device("cpu")
+
+
+def resolve_amp(amp: str, device: torch.device) -> tuple[torch.dtype | None, bool]:
+    """(autocast dtype or None, whether a loss scaler is needed) for ``--amp``."""
+    if amp == "off" or (amp == "auto" and device.type != "cuda"):
+        return None, False
+    if amp == "auto":
+        return (torch.bfloat16, False) if torch.cuda.is_bf16_supported() else (torch.float16, True)
+    if amp == "bf16":
+        return torch.bfloat16, False
+    return torch.float16, device.type == "cuda"
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# configuration in the run folder
+
+
+def _saved_config(run: Path) -> dict[str, Any] | None:
+    path = run / "config.json"
+    if not path.is_file():
+        return None
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except json.JSONDecodeError as exc:
+        raise ConfigError(f"{path}: not valid JSON ({exc})") from None
+
+
+def resolve_run_config(cfg: AnyTrainConfig) -> tuple[AnyTrainConfig, bool]:
+    """The configuration to run and whether this continues an existing run.
+
+    Without ``--resume`` the run folder must not hold a run. With it the saved configuration is used; options of
+    :data:`RESUME_MUTABLE` given on the command line replace the saved ones, any other difference from the saved
+    configuration is a :class:`ConfigError`.
+    """
+    run = Path(cfg.out)
+    saved = _saved_config(run)
+    if not cfg.resume:
+        if saved is not None or ckpt_io.list_checkpoints(run):
+            raise ConfigError(f"{run} already holds a training run; pass --resume to continue it, or another --out")
+        return cfg, False
+    if saved is None:
+        raise ConfigError(f"--resume: {run / 'config.json'} not found (no run to continue in {run})")
+    if saved.get("network") != cfg.network:
+        raise ConfigError(f"--resume: {run} holds a {saved.get('network')} training run, not {cfg.network}")
+    saved_cfg = config_from_dict(type(cfg), saved["config"], str(run / "config.json"))
+    defaults = type(cfg)(out=cfg.out)
+    given = {name for name, _, _ in config_differences(defaults, cfg)}  # options set on the command line
+    problems = []
+    merged = config_to_dict(saved_cfg)
+    for name, saved_value, new_value in config_differences(saved_cfg, cfg):
+        if name in ("out", "resume"):
+            continue
+        if name not in given:
+            continue  # not given: keep the saved value
+        if name in RESUME_MUTABLE:
+            node = merged
+            *parents, leaf = name.split(".")
+            for p in parents:
+                node = node[p]
+            node[leaf] = new_value
+        else:
+            problems.append(f"--{name.replace('_', '-')} (saved {saved_value!r}, given {new_value!r})")
+    if problems:
+        raise ConfigError(
+            f"--resume continues {run} with its saved configuration; these options differ: {'; '.join(problems)}"
+        )
+    merged["resume"] = True
+    merged["out"] = str(cfg.out)
+    merged["stop_after"] = cfg.stop_after  # a limit of this invocation only, never inherited
+    return config_from_dict(type(cfg), merged, "resumed configuration"), True
+
+
+def write_run_config(cfg: AnyTrainConfig, stages: list[Stage], dist_info: DistInfo) -> None:
+    """``RUN/config.json``: the configuration, the resolved architecture, image size and stages."""
+    from videomvs import __version__
+
+    payload = {
+        "network": cfg.network,
+        "config": config_to_dict(dataclasses.replace(cfg, resume=False, stop_after=None)),
+        "resolved": {
+            "arch": cfg.arch_config().to_dict(),
+            "image_size": list(cfg.image_size()),
+            "stages": [dataclasses.asdict(s) for s in stages],
+            "world_size": dist_info.world_size,
+            "global_batch_size": cfg.batch_size * dist_info.world_size,
+            "videomvs_version": __version__,
+            "torch_version": torch.__version__,
+        },
+    }
+    write_json_atomic(Path(cfg.out) / "config.json", payload)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# logging
+
+
+class RunLog:
+    """TensorBoard writer and ``metrics.jsonl`` of the main process (no-ops elsewhere)."""
+
+    def __init__(self, run: Path, *, enabled: bool, tensorboard: bool, purge_step: int | None) -> None:
+        self.enabled = enabled
+        self.path = run / "metrics.jsonl"
+        self.writer = None
+        if not enabled:
+            return
+        if purge_step is not None and self.path.is_file():  # drop what was logged after the checkpoint
+            kept = []
+            for line in self.path.read_text(encoding="utf-8").splitlines():
+                try:
+                    if json.loads(line).get("step", 0) <= purge_step:
+                        kept.append(line)
+                except json.JSONDecodeError:  # a line cut short when the process was killed
+                    continue
+            write_text_atomic(self.path, "".join(line + "\n" for line in kept))
+        if tensorboard:
+            try:
+                from torch.utils.tensorboard import SummaryWriter
+            except ImportError as exc:
+                raise MissingDependencyError(
+                    f"TensorBoard logging needs the tensorboard package ({exc}); install it with "
+                    "pip install 'videomvs[train]' (or pip install tensorboard), or pass --no-tensorboard"
+                ) from None
+            self.writer = SummaryWriter(str(run / "tb"), purge_step=purge_step)
+
+    def scalars(self, step: int, values: dict[str, float], record: dict[str, Any]) -> None:
+        if not self.enabled:
+            return
+        if self.writer is not None:
+            for tag, v in values.items():
+                if v is not None and math.isfinite(v):
+                    self.writer.add_scalar(tag, v, step)
+        with open(self.path, "a", encoding="utf-8") as fh:
+            fh.write(json.dumps({"step": step, **record}) + "\n")
+
+    def image(self, tag: str, image_hw3: np.ndarray, step: int) -> None:
+        if self.enabled and self.writer is not None:
+            self.writer.add_image(tag, image_hw3, step, dataformats="HWC")
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.flush()
+            self.writer.close()
+
+
+def preview_image(image_3hw: torch.Tensor, gt_1hw: torch.Tensor, pred_1hw: torch.Tensor) -> np.ndarray:
+    """Input | ground truth | prediction, side by side, depth colour-mapped over the ground truth's range."""
+    rgb = denormalize_image(image_3hw)
+    gt = gt_1hw[0].detach().float().cpu().numpy()
+    pred = pred_1hw[0].detach().float().cpu().numpy()
+    valid = gt[gt > 0]
+    lo, hi = (float(valid.min()), float(valid.max())) if valid.size else (0.25, 5.0)
+    hi = max(hi, lo + 1e-3)
+    try:
+        from videomvs.viz.colormap import colorize_depth
+
+        gt_rgb, pred_rgb = colorize_depth(gt, lo, hi), colorize_depth(pred, lo, hi)
+    except ImportError:  # matplotlib missing: grey levels
+        def grey(d: np.ndarray) -> np.ndarray:
+            g = np.clip((d - lo) / (hi - lo), 0, 1) * 255
+            return np.repeat(np.where(d > 0, g, 0).astype(np.uint8)[..., None], 3, axis=2)
+
+        gt_rgb, pred_rgb = grey(gt), grey(pred)
+    return np.concatenate([rgb, gt_rgb, pred_rgb], axis=1)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# data
+
+
+def build_datasets(cfg: AnyTrainConfig, progress: bool) -> tuple[TrainingDataset, TrainingDataset | None, str]:
+    """Training and (optional) validation datasets, and a one-line summary."""
+    from videomvs.train.config import parse_size
+
+    d = cfg.data
+    arch = cfg.arch_config()
+    synth_size = parse_size(d.synthetic_size, "--data.synthetic-size", multiple=1)
+    length = 2 if cfg.network == "pair" else d.subsequence_length
+    common = dict(synthetic_frames=d.synthetic_frames, synthetic_size=synth_size, synthetic_objects=d.synthetic_objects,
+                  synthetic_texture_size=d.synthetic_texture_size, synthetic_fps=d.synthetic_fps,
+                  cache_frames=d.cache_frames,
+                  max_scenes=d.max_scenes, progress=progress)
+    crawl = dict(min_distance=d.min_pose_distance, max_distance=d.max_pose_distance,
+                 pair_min_translation=d.pair_min_translation, translation_ratio=d.subsequence_translation_ratio,
+                 crawl_step=d.crawl_step, progress=progress)
+    train_sources = build_sources(d.train_split, d.root, d.synthetic_train, d.synthetic_seed, **common)
+    train_samples = crawl_samples(train_sources, length, **crawl)
+    if not train_samples:
+        raise ConfigError(
+            f"no training samples found in {len(train_sources)} scene(s): no frames obey the pose-distance thresholds "
+            f"[{d.min_pose_distance}, {d.max_pose_distance}] (use longer or faster-moving sequences)"
+        )
+    augmentation = None
+    if not cfg.overfit_batches:
+        augmentation = Augmentation(color_jitter=d.color_jitter, random_reverse=d.random_reverse,
+                                    scale_augmentation=d.scale_augmentation, scale_range=tuple(d.scale_range),
+                                    scale_range_narrow=None if d.scale_range_narrow is None
+                                    else tuple(d.scale_range_narrow))
+    size = cfg.image_size()
+    train = TrainingDataset(train_sources, train_samples, size, crop=d.crop, augmentation=augmentation,
+                            plane_range=(arch.min_depth, arch.max_depth), seed=cfg.seed)
+    summary = f"training: {len(train_samples)} samples of {length} frames from {len(train_sources)} scene(s)"
+    val = None
+    if d.val_split is not None or d.synthetic_val:
+        val_sources = build_sources(d.val_split, d.root, d.synthetic_val, d.synthetic_seed + 1_000_000, **common)
+        val_samples = evenly_spaced(crawl_samples(val_sources, length, **crawl), d.val_samples)
+        if val_samples:
+            val = TrainingDataset(val_sources, val_samples, size, crop=d.crop, augmentation=None,
+                                  plane_range=(arch.min_depth, arch.max_depth), seed=cfg.seed)
+            summary += f"; validation: {len(val_samples)} samples from {len(val_sources)} scene(s)"
+        else:
+            summary += "; validation: no samples found, validation is off"
+    return train, val, summary
+
+
+def _to_device(batch: dict[str, torch.Tensor], device: torch.device) -> dict[str, torch.Tensor]:
+    return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+
+
+def _flips(cfg: AnyTrainConfig, step: int, rank: int) -> torch.Tensor | None:
+    """Per-step horizontal flips of the pair objective (a pure function of seed, step and rank)."""
+    if not isinstance(cfg, PairTrainConfig) or not cfg.flip_augmentation or cfg.overfit_batches:
+        return None
+    rng = np.random.default_rng([cfg.seed, step, rank, 7])
+    return torch.from_numpy(rng.random(2) > 0.5)
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# model
+
+
+def build_model(cfg: AnyTrainConfig) -> PairNet:
+    """The network of ``cfg`` with its seeded random initialisation."""
+    torch.manual_seed(cfg.seed)
+    return build_network(cfg.network, **cfg.arch_config().to_dict())
+
+
+def initialise_weights(model: PairNet, cfg: AnyTrainConfig) -> list[str]:
+    """Apply ``--backbone-weights`` (pair) or ``--init-from`` (fusion); returns what was loaded, one line each."""
+    notes = []
+    if isinstance(cfg, PairTrainConfig) and cfg.backbone_weights is not None:
+        n = ckpt_io.load_backbone_weights(model, cfg.backbone_weights)
+        notes.append(f"MnasNet weights ({n} tensors) from {cfg.backbone_weights}")
+    if isinstance(cfg, FusionTrainConfig) and cfg.init_from is not None:
+        notes.append(ckpt_io.load_initial_weights(model, cfg.init_from, include_decoder=cfg.init_decoder))
+    return notes
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# validation
+
+
+@torch.no_grad()
+def validate(objective: torch.nn.Module, dataset: TrainingDataset, cfg: AnyTrainConfig, device: torch.device,
+             progress: bool) -> dict[str, float]:
+    """Mean loss and the official depth metrics (``videomvs.metrics``) of the last predicted frame of each sample.
+
+    The caller puts the model in eval mode. Returns ``{"loss": …, "abs": …, "abs_inv": …, …}``.
+    """
+    from tqdm import tqdm
+
+    from videomvs.metrics import depth_metrics, mean_metrics
+
+    loader = torch.utils.data.DataLoader(dataset, batch_size=cfg.batch_size, shuffle=False,
+                                         num_workers=min(cfg.data.workers, 2), worker_init_fn=worker_init)
+    losses, per_frame = [], []
+    for batch in tqdm(loader, desc="validating", unit="batch", leave=False, disable=not progress or None):
+        batch = _to_device(batch, device)
+        loss, info = objective(batch["images"], batch["depths"], batch["world_T_cam"], batch["K"], None)
+        losses.append(float(loss) * batch["images"].shape[0])
+        pred = info["depth"].float().cpu().numpy()
+        gt = batch["depths"][:, -1].float().cpu().numpy()
+        for b in range(pred.shape[0]):
+            per_frame.append(depth_metrics(pred[b, 0], gt[b, 0]))
+    out = {"loss": float(sum(losses) / max(len(dataset), 1))}
+    out.update(mean_metrics(per_frame))
+    return out
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# the loop
+
+
+class _StopFlag:
+    """SIGTERM / SIGINT / SIGUSR1 → finish the step, checkpoint, stop (for schedulers that pre-empt jobs)."""
+
+    SIGNALS = ("SIGTERM", "SIGINT", "SIGUSR1")
+
+    def __init__(self) -> None:
+        self.requested = False
+        self._old: dict[int, Any] = {}
+
+    def __enter__(self) -> "_StopFlag":
+        import threading
+
+        if threading.current_thread() is threading.main_thread():
+            for name in self.SIGNALS:
+                sig = getattr(signal, name, None)
+                if sig is not None:
+                    self._old[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        if self.requested:  # second signal: give up at once
+            raise KeyboardInterrupt
+        self.requested = True
+
+    def __exit__(self, *exc: object) -> None:
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+
+
+def _log(msg: str, dist_info: DistInfo) -> None:
+    if dist_info.is_main:
+        print(msg, file=sys.stderr, flush=True)
+
+
+def train(cfg: AnyTrainConfig) -> Path:
+    """Run (or resume) a training run; returns the run folder.
+
+    Raises:
+        ConfigError, SceneError, WeightsError: bad options, data or initial weights (nothing is written then,
+            except that a resumed run's config.json is refreshed).
+        TrainingError: the loss became non-finite.
+    """
+    cfg, resuming = resolve_run_config(cfg)
+    cfg.validate()
+    run = Path(cfg.out)
+    device_kind = "cuda" if (cfg.device == "cuda" or (cfg.device == "auto" and torch.cuda.is_available())) else "cpu"
+    dist_info = init_distributed(device_kind)
+    try:
+        return _train(cfg, resuming, run, dist_info)
+    finally:
+        if dist_info.enabled:
+            import torch.distributed as dist
+
+            if dist.is_initialized():
+                dist.destroy_process_group()
+
+
+def _train(cfg: AnyTrainConfig, resuming: bool, run: Path, dist_info: DistInfo) -> Path:
+    device = resolve_device(cfg.device, dist_info)
+    amp_dtype, use_scaler = resolve_amp(cfg.amp, device)
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    if cfg.deterministic:
+        os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
+        torch.use_deterministic_algorithms(True)
+        torch.backends.cudnn.benchmark = False
+    elif device.type == "cuda":
+        torch.backends.cudnn.benchmark = True
+    progress = cfg.progress and dist_info.is_main
+    stages = stages_for(cfg)
+    total_steps = stage_start(stages, len(stages))
+
+    # everything that can fail on bad input happens before anything is written
+    train_ds, val_ds, summary = build_datasets(cfg, progress)
+    model = build_model(cfg)
+    state = None
+    latest = ckpt_io.latest_checkpoint(run) if resuming else None
+    if latest is not None:
+        state = ckpt_io.load_checkpoint(latest)
+        if state["network"] != cfg.network or ckpt_io.checkpoint_arch(state) != cfg.arch_config().to_dict():
+            raise ckpt_io.CheckpointError(f"{latest}: its network/architecture differs from {run / 'config.json'}")
+        expected = locate_step(stages, int(state["step"]))
+        saved_at = (int(state["stage_index"]), int(state["stage_step"]))
+        at_stage_end = saved_at[1] == stages[saved_at[0]].steps if saved_at[0] < len(stages) else False
+        if expected != saved_at and not (at_stage_end and expected == (saved_at[0] + 1, 0)):
+            raise ckpt_io.CheckpointError(
+                f"{latest}: step {state['step']} is step {saved_at[1]} of stage {state['stage_name']}, but the "
+                "stage lengths given now put it elsewhere; only stages that have not started may change length"
+            )
+        model.load_state_dict(state["model"])
+        notes = [f"resuming from {latest} (step {state['step']})"]
+    else:
+        notes = initialise_weights(model, cfg)
+        if resuming:
+            notes.append(f"--resume: no checkpoint in {run} yet, starting from step 0")
+    model.to(device)
+    _barrier(dist_info)
+
+    if dist_info.is_main:
+        run.mkdir(parents=True, exist_ok=True)
+        write_run_config(cfg, stages, dist_info)
+    _barrier(dist_info)
+    global_step = int(state["step"]) if state is not None else 0
+    log = RunLog(run, enabled=dist_info.is_main, tensorboard=cfg.tensorboard,
+                 purge_step=global_step if resuming else None)
+    _log(f"videomvs train {cfg.network}: {summary}", dist_info)
+    for note in notes:
+        _log(f"  {note}", dist_info)
+    _log(f"  {sum(p.numel() for p in model.parameters()):,} parameters; {dist_info.world_size} process(es) on "
+         f"{device}; AMP {amp_dtype if amp_dtype is not None else 'off'}; stages "
+         + ", ".join(f"{s.name} ({s.steps})" for s in stages), dist_info)
+
+    if state is not None:
+        rng_states = state.get("rng") or []
+        if len(rng_states) == dist_info.world_size:
+            ckpt_io.restore_rng(rng_states[dist_info.rank])
+        elif rng_states:
+            ckpt_io.restore_rng(rng_states[0])
+    best: dict[str, dict[str, float]] = dict(state.get("best", {})) if state is not None else {}
+
+    sampler = StreamBatchSampler(len(train_ds), cfg.batch_size, seed=cfg.seed, rank=dist_info.rank,
+                                 world_size=dist_info.world_size, start=global_step,
+                                 repeat_batches=cfg.overfit_batches)
+    loader = torch.utils.data.DataLoader(
+        train_ds, batch_sampler=sampler, num_workers=cfg.data.workers, worker_init_fn=worker_init,
+        pin_memory=device.type == "cuda", persistent_workers=False,
+        prefetch_factor=2 if cfg.data.workers > 0 else None,
+    )
+    batches = iter(loader)
+    stage_index, stage_step = locate_step(stages, global_step)
+    steps_this_run = 0
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=total_steps, initial=global_step, desc="training", unit="step", dynamic_ncols=True)
+
+    def save(stage_k: int, stage_done: int, optimizer: torch.optim.Optimizer, scaler: Any) -> None:
+        rng_all = _gather_objects(ckpt_io.capture_rng(), dist_info)
+        if dist_info.is_main:
+            payload = {
+                "network": cfg.network,
+                "arch": json.dumps(cfg.arch_config().to_dict()),
+                "preset": cfg.preset,
+                "step": global_step,
+                "stage_index": stage_k,
+                "stage_name": stages[stage_k].name,
+                "stage_step": stage_done,
+                "next_batch": global_step,
+                "model": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+                "optimizer": optimizer.state_dict(),
+                "scaler": scaler.state_dict() if scaler is not None else None,
+                "rng": rng_all,
+                "best": best,
+                "world_size": dist_info.world_size,
+                "config": json.dumps(config_to_dict(cfg)),
+            }
+            ckpt_io.save_checkpoint(ckpt_io.step_checkpoint_path(run, global_step), payload)
+            ckpt_io.prune_checkpoints(run, cfg.keep_checkpoints)
+        _barrier(dist_info)
+
+    stopped = False
+    try:
+        with _StopFlag() as stop_flag:
+            for k in range(stage_index, len(stages)):
+                stage = stages[k]
+                done_in_stage = stage_step if k == stage_index else 0
+                if done_in_stage == 0 and stage.init_from_best:
+                    best_path = ckpt_io.best_checkpoint_path(run, stage.init_from_best)
+                    if best_path.is_file():
+                        model.load_state_dict(ckpt_io.load_checkpoint(best_path)["model"])
+                        _log(f"  stage {stage.name}: starting from {best_path}", dist_info)
+                    else:
+                        _log(f"  stage {stage.name}: no {best_path.name} (stage {stage.init_from_best} was not "
+                             "validated); continuing from the current weights", dist_info)
+                params = apply_stage(model, stage, freeze_bn=cfg.freeze_bn)
+                optimizer = make_optimizer(params, stage, cfg.betas, cfg.weight_decay)
+                scaler = torch.amp.GradScaler(device.type) if use_scaler else None
+                if state is not None and done_in_stage > 0 and int(state.get("stage_index", -1)) == k:
+                    optimizer.load_state_dict(state["optimizer"])
+                    if scaler is not None and state.get("scaler"):
+                        scaler.load_state_dict(state["scaler"])
+                objective = make_objective(model, cfg.network, two_way=getattr(cfg, "two_way", True),
+                                           warp=stage.warp, amp_dtype=amp_dtype)
+                wrapped: torch.nn.Module = objective
+                if dist_info.enabled:
+                    from torch.nn.parallel import DistributedDataParallel
+
+                    wrapped = DistributedDataParallel(
+                        objective, device_ids=[device.index] if device.type == "cuda" else None,
+                        static_graph=True,  # same parameters used every step; finds the unused ones (FPN top conv)
+                    )
+                _log(f"  stage {stage.name}: {trainable_count(params):,} trainable parameters, lr {stage.lr:g}, "
+                     f"steps {done_in_stage}/{stage.steps}" + (f", warp {stage.warp}" if cfg.network == "fusion"
+                                                              else ""), dist_info)
+                set_train_mode(model, stage, freeze_bn=cfg.freeze_bn)
+                t_last = time.perf_counter()
+                for s in range(done_in_stage, stage.steps):
+                    batch = _to_device(next(batches), device)
+                    loss, info = wrapped(batch["images"], batch["depths"], batch["world_T_cam"], batch["K"],
+                                         _flips(cfg, global_step, dist_info.rank))
+                    loss_value = float(loss.detach())
+                    nonfinite = 0.0 if math.isfinite(loss_value) else 1.0
+                    stop_now, any_nonfinite = _all_reduce_max([float(stop_flag.requested), nonfinite], dist_info,
+                                                              device)
+                    if any_nonfinite:
+                        raise TrainingError(
+                            f"the loss became non-finite at step {global_step + 1} (stage {stage.name}); the newest "
+                            f"checkpoint in {ckpt_io.checkpoint_dir(run)} is from before it"
+                        )
+                    optimizer.zero_grad(set_to_none=True)
+                    if scaler is not None:
+                        scaler.scale(loss).backward()
+                        if cfg.grad_clip is not None:
+                            scaler.unscale_(optimizer)
+                            torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+                        scaler.step(optimizer)
+                        scaler.update()
+                    else:
+                        loss.backward()
+                        if cfg.grad_clip is not None:
+                            torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+                        optimizer.step()
+                    global_step += 1
+                    steps_this_run += 1
+                    stage_done = s + 1
+                    if bar is not None:
+                        bar.update(1)
+                        bar.set_postfix(stage=stage.name, loss=f"{loss_value:.4f}")
+
+                    if global_step % cfg.log_every == 0 or stage_done == stage.steps:
+                        count = float(info["l1_inv_count"])
+                        l1 = float(info["l1_inv_sum"]) / count if count > 0 else float("nan")
+                        loss_mean, l1_mean = _all_reduce_mean([loss_value, l1], dist_info, device)
+                        now = time.perf_counter()
+                        log.scalars(global_step, {"train/loss": loss_mean, "train/l1_inv_full": l1_mean,
+                                                  "train/lr": stage.lr, "train/sec_per_step": now - t_last},
+                                    {"split": "train", "stage": stage.name, "loss": loss_mean, "l1_inv_full": l1_mean,
+                                     "lr": stage.lr})
+                        t_last = now
+                    if cfg.preview_every and global_step % cfg.preview_every == 0 and dist_info.is_main:
+                        log.image(f"preview/{stage.name}", preview_image(
+                            batch["images"][0, -1], batch["depths"][0, -1], info["depth"][0]), global_step)
+
+                    end_of_stage = stage_done == stage.steps
+                    if val_ds is not None and ((cfg.val_every and global_step % cfg.val_every == 0) or end_of_stage):
+                        if dist_info.is_main:
+                            model.eval()
+                            metrics = validate(objective, val_ds, cfg, device, progress)
+                            log.scalars(global_step, {f"val/{k2}": v for k2, v in metrics.items()},
+                                        {"split": "val", "stage": stage.name, **metrics})
+                            previous = best.get(stage.name)
+                            if math.isfinite(metrics["loss"]) and (previous is None or
+                                                                   metrics["loss"] < previous["loss"]):
+                                best[stage.name] = {"loss": metrics["loss"], "step": global_step,
+                                                    "abs_inv": metrics.get("abs_inv", float("nan"))}
+                                ckpt_io.save_checkpoint(ckpt_io.best_checkpoint_path(run, stage.name), {
+                                    "network": cfg.network, "arch": json.dumps(cfg.arch_config().to_dict()),
+                                    "preset": cfg.preset, "step": global_step, "stage_name": stage.name,
+                                    "model": {k2: v.detach().cpu() for k2, v in model.state_dict().items()},
+                                    "val": metrics,
+                                })
+                            set_train_mode(model, stage, freeze_bn=cfg.freeze_bn)
+                        best = _gather_objects(best, dist_info)[0]
+                        _barrier(dist_info)
+
+                    stop = bool(stop_now) or (cfg.stop_after is not None and steps_this_run >= cfg.stop_after)
+                    if global_step % cfg.ckpt_every == 0 or end_of_stage or stop:
+                        save(k, stage_done, optimizer, scaler)
+                    if stop:
+                        stopped = True
+                        break
+                if stopped:
+                    break
+                del wrapped
+            if stopped:
+                _log(f"stopped at step {global_step}/{total_steps}; continue with --resume --out {run}", dist_info)
+    finally:
+        if bar is not None:
+            bar.close()
+        log.close()
+        del batches
+
+    if dist_info.enabled and cfg.verify_replicas:
+        sums = _gather_objects(parameter_checksum(model), dist_info)
+        if dist_info.is_main:
+            write_json_atomic(run / "replicas.json", {"step": global_step, "checksums": sums,
+                                                      "identical": len(set(sums)) == 1})
+        if len(set(sums)) != 1:
+            raise TrainingError(f"the {dist_info.world_size} replicas' parameters differ at step {global_step} "
+                                f"(see {run / 'replicas.json'})")
+    if not stopped:
+        _log(f"finished {global_step} steps; export the weights with: videomvs export-weights {run} --out FILE",
+             dist_info)
+    return run

@@ -1,0 +1,214 @@
+"""Training forward passes: a batch in, the summed multi-scale loss (and what logging needs) out.
+
+:class:`PairObjective` follows the supplementary's pair training: one measurement frame, both images predicted as
+the reference in turn (``two_way``), with random horizontal flips of the reference features, cost volume, image
+and ground truth. :class:`FusionObjective` runs a subsequence through the fusion network: frame 0 only serves as
+the first measurement frame; frames 1 … L−1 are predicted in order with the previous frame as measurement frame,
+carrying the recurrent state, and the hidden state is warped with ground-truth depth (``warp="gt"``, reduced to
+1/32 by nearest sampling) or with the network's own previous prediction, detached (``warp="pred"``).
+
+Both are ``nn.Module`` s wrapping the network so that :class:`torch.nn.parallel.DistributedDataParallel` can wrap
+them. Under mixed precision the convolutions run in the autocast dtype, while the plane-sweep cost volume, the
+hidden-state warp and the recurrent cell run in float32 (poses and pixel coordinates need it).
+"""
+
+from __future__ import annotations
+
+import contextlib
+from typing import Literal
+
+import torch
+from torch import nn
+
+from videomvs import geometry
+from videomvs.models import FusionState, PairNet
+from videomvs.train.loss import inverse_depth_l1, multiscale_inverse_depth_loss
+
+
+class _Objective(nn.Module):
+    def __init__(self, model: PairNet, *, amp_dtype: torch.dtype | None = None) -> None:
+        super().__init__()
+        self.model = model
+        self.amp_dtype = amp_dtype
+
+    def _device_type(self, x: torch.Tensor) -> str:
+        return x.device.type
+
+    def autocast(self, like: torch.Tensor):
+        """Autocast context for the convolutions (a no-op without AMP)."""
+        if self.amp_dtype is None:
+            return contextlib.nullcontext()
+        return torch.autocast(self._device_type(like), dtype=self.amp_dtype)
+
+    def full_precision(self, like: torch.Tensor):
+        """Autocast switched off (geometry, cell, loss)."""
+        if self.amp_dtype is None:
+            return contextlib.nullcontext()
+        return torch.autocast(self._device_type(like), enabled=False)
+
+    def batched_features(self, images_bl3hw: torch.Tensor) -> list[tuple[torch.Tensor, ...]]:
+        """FPN features of every frame, computed in one batch; returns L tuples of (B, C, h, w) levels."""
+        b, length = images_bl3hw.shape[:2]
+        with self.autocast(images_bl3hw):
+            levels = self.model.features(images_bl3hw.flatten(0, 1))
+        levels = [lv.view(b, length, *lv.shape[1:]) for lv in levels]
+        return [tuple(lv[:, i] for lv in levels) for i in range(length)]
+
+
+def _check_batch(images: torch.Tensor, depths: torch.Tensor, poses: torch.Tensor, K: torch.Tensor) -> None:
+    if images.dim() != 5 or images.shape[2] != 3:
+        raise ValueError(f"images must be (B, L, 3, H, W), got {tuple(images.shape)}")
+    b, length, _, h, w = images.shape
+    if tuple(depths.shape) != (b, length, 1, h, w):
+        raise ValueError(f"depths must be {(b, length, 1, h, w)}, got {tuple(depths.shape)}")
+    if tuple(poses.shape) != (b, length, 4, 4):
+        raise ValueError(f"world_T_cam must be {(b, length, 4, 4)}, got {tuple(poses.shape)}")
+    if tuple(K.shape) != (b, 3, 3):
+        raise ValueError(f"K must be {(b, 3, 3)}, got {tuple(K.shape)}")
+
+
+class PairObjective(_Objective):
+    """Pair-network training loss of a batch of pairs.
+
+    Args:
+        model: a :class:`~videomvs.models.PairNet`.
+        two_way: predict both images as the reference (else only the second, with the first as measurement).
+        amp_dtype: autocast dtype, or None.
+    """
+
+    def __init__(self, model: PairNet, *, two_way: bool = True, amp_dtype: torch.dtype | None = None) -> None:
+        super().__init__(model, amp_dtype=amp_dtype)
+        self.two_way = two_way
+
+    def forward(
+        self,
+        images: torch.Tensor,
+        depths: torch.Tensor,
+        world_T_cam: torch.Tensor,
+        K: torch.Tensor,
+        flips: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """Loss of a batch.
+
+        Args:
+            images: (B, 2, 3, H, W) normalised; depths: (B, 2, 1, H, W) metres; world_T_cam: (B, 2, 4, 4);
+            K: (B, 3, 3) at the image resolution.
+            flips: optional (2,) bool: flip the prediction with reference 0 / reference 1 horizontally.
+        Returns:
+            ``(loss, info)``: the summed loss (scalar) and, detached, ``depth`` (B, 1, H, W) prediction of
+            reference 1 (un-flipped), ``l1_inv_sum`` / ``l1_inv_count`` at full resolution.
+        """
+        _check_batch(images, depths, world_T_cam, K)
+        if images.shape[1] != 2:
+            raise ValueError(f"pair training needs 2 frames per sample, got {images.shape[1]}")
+        feats = self.batched_features(images)
+        directions = [(0, 1), (1, 0)] if self.two_way else [(1, 0)]
+        loss = images.new_zeros((), dtype=torch.float32)
+        info: dict[str, torch.Tensor] = {}
+        l1_sum = images.new_zeros((), dtype=torch.float32)
+        l1_count = images.new_zeros((), dtype=torch.float32)
+        for ref, src in directions:
+            with self.full_precision(images):
+                cost = self.model.cost_volume(
+                    feats[ref][0].float(), [feats[src][0].float()], world_T_cam[:, ref], [world_T_cam[:, src]], K
+                )
+            ref_feats = feats[ref]
+            image = images[:, ref]
+            depth = depths[:, ref]
+            flipped = bool(flips[ref]) if flips is not None else False
+            if flipped:
+                ref_feats = tuple(torch.flip(f, dims=[-1]) for f in ref_feats)
+                cost = torch.flip(cost, dims=[-1])
+                image = torch.flip(image, dims=[-1])
+                depth = torch.flip(depth, dims=[-1])
+            with self.autocast(images):
+                skips, bottom = self.model.encode(ref_feats, cost)
+                out = self.model.decode(image, skips, bottom)
+            with self.full_precision(images):
+                inverse = [inv.float() for inv in out.inverse_depths]
+                loss = loss + multiscale_inverse_depth_loss(inverse, depth)
+                s, n = inverse_depth_l1(inverse[-1].detach(), depth)
+            l1_sum, l1_count = l1_sum + s, l1_count + n
+            if ref == 1:
+                pred = out.depths[-1].detach().float()
+                info["depth"] = torch.flip(pred, dims=[-1]) if flipped else pred
+        info["l1_inv_sum"] = l1_sum
+        info["l1_inv_count"] = l1_count
+        return loss, info
+
+
+class FusionObjective(_Objective):
+    """Fusion-network training loss of a batch of subsequences.
+
+    Args:
+        model: a :class:`~videomvs.models.FusionNet`.
+        warp: ``gt`` (ground-truth depth warps the hidden state) or ``pred`` (the detached previous prediction).
+        amp_dtype: autocast dtype, or None.
+    """
+
+    def __init__(self, model: PairNet, *, warp: Literal["gt", "pred"] = "gt",
+                 amp_dtype: torch.dtype | None = None) -> None:
+        super().__init__(model, amp_dtype=amp_dtype)
+        if warp not in ("gt", "pred"):
+            raise ValueError(f"warp must be 'gt' or 'pred', got {warp!r}")
+        self.warp = warp
+
+    def forward(
+        self,
+        images: torch.Tensor,
+        depths: torch.Tensor,
+        world_T_cam: torch.Tensor,
+        K: torch.Tensor,
+        flips: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """Loss of a batch, summed over frames 1 … L−1.
+
+        Args:
+            images: (B, L, 3, H, W); depths: (B, L, 1, H, W); world_T_cam: (B, L, 4, 4); K: (B, 3, 3).
+            flips: ignored (accepted for a uniform call).
+        Returns:
+            ``(loss, info)`` with, detached, ``depth`` (B, 1, H, W) = the last frame's prediction and
+            ``l1_inv_sum`` / ``l1_inv_count`` at full resolution over all predicted frames.
+        """
+        _check_batch(images, depths, world_T_cam, K)
+        b, length, _, height, width = images.shape
+        feats = self.batched_features(images)
+        state: FusionState | None = None
+        loss = images.new_zeros((), dtype=torch.float32)
+        l1_sum = images.new_zeros((), dtype=torch.float32)
+        l1_count = images.new_zeros((), dtype=torch.float32)
+        pred = None
+        for i in range(1, length):
+            pose = world_T_cam[:, i]
+            with self.full_precision(images):
+                cost = self.model.cost_volume(feats[i][0].float(), [feats[i - 1][0].float()], pose,
+                                              [world_T_cam[:, i - 1]], K)
+            with self.autocast(images):
+                skips, bottom = self.model.encode(feats[i], cost)
+            with self.full_precision(images):
+                hypothesis = None
+                if state is not None and self.warp == "gt":
+                    hypothesis = geometry.downsample_nearest(depths[:, i], 32)
+                hidden, cell, _ = self.model.fuse(bottom.float(), state, pose, K, (height, width),
+                                                  depth_hypothesis=hypothesis)
+            with self.autocast(images):
+                out = self.model.decode(images[:, i], skips, hidden)
+            with self.full_precision(images):
+                inverse = [inv.float() for inv in out.inverse_depths]
+                loss = loss + multiscale_inverse_depth_loss(inverse, depths[:, i])
+                s, n = inverse_depth_l1(inverse[-1].detach(), depths[:, i])
+            l1_sum, l1_count = l1_sum + s, l1_count + n
+            pred = out.depths[-1].float()
+            state = FusionState(hidden=hidden, cell=cell, depth_b1hw=pred.detach(), world_T_cam=pose)
+        assert pred is not None
+        return loss, {"depth": pred.detach(), "l1_inv_sum": l1_sum, "l1_inv_count": l1_count}
+
+
+def make_objective(model: PairNet, network: str, *, two_way: bool = True, warp: str = "gt",
+                   amp_dtype: torch.dtype | None = None) -> _Objective:
+    """The objective of ``network`` (``pair``/``fusion``)."""
+    if network == "pair":
+        return PairObjective(model, two_way=two_way, amp_dtype=amp_dtype)
+    if network == "fusion":
+        return FusionObjective(model, warp=warp, amp_dtype=amp_dtype)  # type: ignore[arg-type]
+    raise ValueError(f"unknown network {network!r}")
