@@ -1,0 +1,101 @@
+"""``videomvs export-weights RUN --out FILE [--fp16]``: a training run's weights as a project safetensors file.
+
+The file's metadata records the network and the resolved architecture (so ``videomvs predict --weights FILE``
+rebuilds the right network, whatever preset or ablation was trained) and, as provenance, the run, the checkpoint,
+its step and stage, the preset and the validation results.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated
+
+import tyro
+
+
+@dataclass
+class ExportWeightsConfig:
+    """Export the weights of a training run (its newest checkpoint by default) to a .safetensors file."""
+
+    run: tyro.conf.Positional[Annotated[Path, tyro.conf.arg(metavar="RUN")]]
+    """Training run folder (or a checkpoint .pt file)."""
+    out: Path
+    """Output .safetensors file."""
+    checkpoint: str = "last"
+    """Which checkpoint of RUN: 'last' (newest numbered), 'best' (best validated, of the latest stage that has
+    one), 'best:STAGE', or a path to a .pt file."""
+    fp16: bool = False
+    """Store floating-point tensors as float16 (half the size; predict loads them back as float32)."""
+    overwrite: bool = False
+    """Replace --out if it exists."""
+
+
+BEST_ORDER: tuple[str, ...] = ("cell_finetune", "everything", "fpn_encoder", "cell_decoder", "all", "backbone_frozen")
+"""Stages whose best_*.pt ``--checkpoint best`` looks for, latest stage first."""
+
+
+def select_checkpoint(run: Path, which: str) -> Path:
+    """The checkpoint file that ``--checkpoint`` names for ``run``."""
+    from videomvs.train import checkpoint as ckpt_io
+
+    if run.is_file():
+        return run
+    if not run.is_dir():
+        raise ckpt_io.CheckpointError(f"training run not found: {run}")
+    if which == "last":
+        latest = ckpt_io.latest_checkpoint(run)
+        if latest is None:
+            raise ckpt_io.CheckpointError(f"{run}: no checkpoints/step_*.pt (is it a training run folder?)")
+        return latest
+    if which == "best" or which.startswith("best:"):
+        stages = [which.split(":", 1)[1]] if ":" in which else list(BEST_ORDER)
+        for stage in stages:
+            path = ckpt_io.best_checkpoint_path(run, stage)
+            if path.is_file():
+                return path
+        raise ckpt_io.CheckpointError(f"{run}: no best_*.pt checkpoint for {which!r} (was the run validated?)")
+    path = Path(which)
+    if not path.is_file():
+        raise ckpt_io.CheckpointError(f"--checkpoint {which}: not 'last', 'best', 'best:STAGE' or an existing file")
+    return path
+
+
+def run(cfg: ExportWeightsConfig) -> int:
+    import json
+
+    import torch
+
+    from videomvs.errors import ConfigError
+    from videomvs.models import ArchConfig, build_network
+    from videomvs.train import checkpoint as ckpt_io
+    from videomvs.weights import load_state_dict_strict, save_weights
+
+    if cfg.out.suffix != ".safetensors":
+        raise ConfigError(f"--out must end in .safetensors, got {cfg.out}")
+    if cfg.out.exists() and not cfg.overwrite:
+        raise ConfigError(f"{cfg.out} exists; pass --overwrite to replace it")
+    path = select_checkpoint(cfg.run, cfg.checkpoint)
+    state = ckpt_io.load_checkpoint(path)
+    try:
+        arch = ArchConfig.from_dict(ckpt_io.checkpoint_arch(state))
+    except (TypeError, ValueError) as exc:
+        raise ckpt_io.CheckpointError(f"{path}: bad architecture in the checkpoint ({exc})") from None
+    model = build_network(str(state["network"]), **arch.to_dict())
+    load_state_dict_strict(model, state["model"], str(path))
+    provenance = {
+        "source": "trained with videomvs train",
+        "run": str(cfg.run),
+        "checkpoint": str(path),
+        "step": int(state.get("step", -1)),
+        "stage": str(state.get("stage_name", "")),
+        "preset": str(state.get("preset", "")),
+    }
+    if "val" in state:
+        provenance["validation"] = {k: float(v) for k, v in dict(state["val"]).items()}
+    if "config" in state:
+        provenance["config"] = json.loads(state["config"])
+    save_weights(model, cfg.out, provenance=provenance, dtype=torch.float16 if cfg.fp16 else None)
+    size = cfg.out.stat().st_size
+    print(f"wrote {cfg.out} ({state['network']}net, step {provenance['step']}, {size / 1e6:.1f} MB) from {path}")
+    return 0
