@@ -227,6 +227,17 @@ def test_dataset_scale_augmentation_scales_depth_and_translation(tmp_path: Path)
     assert plain["images"].shape == (3, 3, 32, 32) and plain["depths"].shape == (3, 1, 32, 32)
 
 
+def test_dataset_scale_is_narrowed_to_the_plane_range(tmp_path: Path) -> None:
+    from videomvs.train.data import Sample
+
+    deep = SceneFolderSource(write_tiny_scene(tmp_path / "deep", n=3, width=32, height=32, depth_mm=19000))
+    aug = Augmentation(color_jitter=False, random_reverse=False, scale_range_narrow=None)
+    ds = TrainingDataset([deep], [Sample(0, (0, 1))], (32, 32), crop=False, augmentation=aug, seed=1)
+    scales = [float(ds[(e, 0)]["scale"]) for e in range(24)]
+    assert all(0.666 <= s <= 20.0 / 19.0 + 1e-6 for s in scales) and max(scales) > 1.0
+    assert all(float(ds[(e, 0)]["depths"].max()) <= 20.0 + 1e-4 for e in range(8))
+
+
 def test_dataset_random_reverse(tmp_path: Path) -> None:
     source = SceneFolderSource(write_tiny_scene(tmp_path / "s", n=4, width=32, height=32))
     from videomvs.train.data import Sample
@@ -365,6 +376,16 @@ def test_overfits_a_fixed_batch(synth_root: Path, network: str) -> None:
     assert sum(b < a for a, b in zip(losses[:-1], losses[1:])) >= 9, losses
 
 
+@pytest.mark.parametrize("ablation", [{"cell": "gru"}, {"fusion": "naive"}, {"lstm_variant": 3}])
+def test_fusion_ablations_train(synth_root: Path, ablation: dict) -> None:
+    batch = _fixed_batch(synth_root, 3)
+    model = build_network("fusion", **TINY_ARCH, **ablation).train()
+    loss, _ = FusionObjective(model, warp="gt")(batch["images"], batch["depths"], batch["world_T_cam"], batch["K"])
+    loss.backward()
+    cell_grads = [p.grad for n, p in model.named_parameters() if group_of(n) == "cell"]
+    assert cell_grads and all(g is not None and torch.isfinite(g).all() for g in cell_grads)
+
+
 def test_fusion_pred_warp_and_bf16_autocast_on_cpu(synth_root: Path) -> None:
     batch = _fixed_batch(synth_root, 3)
     model = build_network("fusion", **TINY_ARCH).train()
@@ -402,6 +423,17 @@ def test_train_pair_overfit_cli_writes_run_folder(synth_root: Path, tmp_path: Pa
     assert (run / "config.json").read_bytes() == before
     # --resume with a different architecture is refused
     assert cli_main(["train", "pair", "--out", str(run), "--resume", "--arch.hyper-channels", "8"]) == 2
+
+
+def test_train_bad_input_writes_nothing(synth_root: Path, tmp_path: Path) -> None:
+    run = tmp_path / "bad"
+    assert cli_main(["train", "pair", "--out", str(run), *TINY_ARGS, "--data.train-split",
+                     str(tmp_path / "missing.txt")]) == 2
+    assert cli_main(["train", "pair", "--out", str(run), *TINY_ARGS]) == 2  # no data at all
+    assert cli_main(["train", "fusion", "--out", str(run), *TINY_ARGS, *_data_args(synth_root),
+                     "--init-from", str(tmp_path / "nowhere")]) == 2
+    assert cli_main(["train", "pair", "--out", str(run), "--resume"]) == 2  # nothing to resume
+    assert not run.exists()
 
 
 def _pair_cmd(run: Path, root: Path, steps: int) -> list[str]:
