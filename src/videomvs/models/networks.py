@@ -171,6 +171,16 @@ class PairNet(nn.Module):
         return self.decoder(image_b3hw, skips, bottom)
 
     # ---- full pass ----------------------------------------------------------------------------------------
+    def _encode_views(
+        self, ref_image_b3hw, src_images, world_T_ref, world_T_srcs, K_b33
+    ) -> tuple[list[torch.Tensor], torch.Tensor, torch.Tensor]:
+        """Features of every view → cost volume → encoder: (skips, bottleneck, cost volume)."""
+        ref_features = self.features(ref_image_b3hw)
+        src_halves = [self.features(img)[0] for img in _as_list(src_images)]
+        cost = self.cost_volume(ref_features[0], src_halves, world_T_ref, _as_list(world_T_srcs), K_b33)
+        skips, bottom = self.encode(ref_features, cost)
+        return skips, bottom, cost
+
     def forward(
         self,
         ref_image_b3hw: torch.Tensor,
@@ -191,12 +201,7 @@ class PairNet(nn.Module):
         Returns:
             :class:`NetworkOutput` with ``depth`` at all scales.
         """
-        src_list = _as_list(src_images)
-        pose_list = _as_list(world_T_srcs)
-        ref_features = self.features(ref_image_b3hw)
-        src_halves = [self.features(img)[0] for img in src_list]
-        cost = self.cost_volume(ref_features[0], src_halves, world_T_ref, pose_list, K_b33)
-        skips, bottom = self.encode(ref_features, cost)
+        skips, bottom, cost = self._encode_views(ref_image_b3hw, src_images, world_T_ref, world_T_srcs, K_b33)
         depth = self.decode(ref_image_b3hw, skips, bottom)
         return NetworkOutput(depth=depth, extras={"cost_volume": cost, "bottleneck": bottom})
 
@@ -298,12 +303,7 @@ class FusionNet(PairNet):
         Returns:
             :class:`NetworkOutput` whose ``state`` feeds the next keyframe.
         """
-        src_list = _as_list(src_images)
-        pose_list = _as_list(world_T_srcs)
-        ref_features = self.features(ref_image_b3hw)
-        src_halves = [self.features(img)[0] for img in src_list]
-        cost = self.cost_volume(ref_features[0], src_halves, world_T_ref, pose_list, K_b33)
-        skips, bottom = self.encode(ref_features, cost)
+        skips, bottom, cost = self._encode_views(ref_image_b3hw, src_images, world_T_ref, world_T_srcs, K_b33)
         image_hw = (ref_image_b3hw.shape[-2], ref_image_b3hw.shape[-1])
         hidden, cell, extras = self.fuse(bottom, state, world_T_ref, K_b33, image_hw, depth_hypothesis)
         depth = self.decode(ref_image_b3hw, skips, hidden)
