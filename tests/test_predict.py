@@ -138,3 +138,15 @@ def test_crop_predictions_are_scored_on_the_cropped_region(tmp_path):
     assert proc.returncode == 0, proc.stderr
     by_evaluate = json.loads((out / "metrics.json").read_text())
     assert by_evaluate["mean"] == pytest.approx(by_predict["mean"], rel=1e-9)
+
+
+def test_default_network_size_comes_from_the_weights():
+    from videomvs.commands.export_weights import _inference_size
+    from videomvs.commands.predict import default_input_size
+
+    assert default_input_size({"provenance": {"input_size": [160, 128]}}) == "160x128"
+    assert default_input_size({"provenance": {}}) == "320x256"
+    # trained on 128×128 crops → tested on whole 5:4 frames at the same pixel scale, like the paper's 256² → 320×256
+    assert _inference_size({"preset": "small"}) == [160, 128]
+    assert _inference_size({"preset": "paper"}) == [320, 256]
+    assert _inference_size({"config": json.dumps({"data": {"image_size": "96x96"}})}) == [128, 96]

@@ -24,7 +24,7 @@ class BenchConfig:
     network: Literal["fusion", "pair"] = "fusion"
     """Network to time."""
     size: str = "320x256"
-    """Network input WIDTHxHEIGHT."""
+    """Network input WIDTHxHEIGHT (the paper's test size by default)."""
     measurement_frames: int = 2
     """Measurement frames per keyframe."""
     device: Literal["cpu", "cuda"] = "cpu"

@@ -33,7 +33,9 @@ class DemoConfig:
     frames: int = 150
     """Frames of the synthetic scene (30 fps)."""
     size: str = "320x256"
-    """Synthetic image size WIDTHxHEIGHT (the network runs at the same size)."""
+    """Synthetic image size WIDTHxHEIGHT."""
+    network_size: str | None = None
+    """Network input WIDTHxHEIGHT (default: the size recommended by the weights, else 320x256)."""
     network: Literal["fusion", "pair"] = "fusion"
     """Network to run."""
     weights: Path | None = None
@@ -94,7 +96,8 @@ def run(cfg: DemoConfig) -> int:
     recording_id = f"videomvs-demo-{scene_dir.name}"
     pred_dir = out / "prediction"
     run_predict(PredictConfig(
-        scene=scene_dir, out=pred_dir, weights=cfg.weights, network=cfg.network, size=cfg.size, threads=cfg.threads,
+        scene=scene_dir, out=pred_dir, weights=cfg.weights, network=cfg.network, size=cfg.network_size,
+        threads=cfg.threads,
         rerun=(out / "recording.rrd") if cfg.rerun else None, rerun_recording_id=recording_id, progress=cfg.progress,
     ))
     written = [pred_dir / "predictions.npz", pred_dir / "depth", pred_dir / "preview", pred_dir / "metrics.json"]

@@ -61,6 +61,26 @@ def select_checkpoint(run: Path, which: str) -> Path:
     return path
 
 
+def _inference_size(state: dict) -> list[int]:
+    """Input (width, height) that ``videomvs predict`` uses by default for these weights.
+
+    Training crops to the training size's aspect ratio and resizes (256×256 for the paper); testing keeps the
+    whole frame at the same height and pixel scale, 5:4 like the official 320×256 — so a 128×128-trained model is
+    run at 160×128.
+    """
+    import json
+
+    from videomvs.models.presets import TRAIN_SIZES
+
+    config = json.loads(state["config"]) if "config" in state else {}
+    text = (config.get("data") or {}).get("image_size")
+    if text:
+        _, h = (int(v) for v in str(text).lower().split("x"))
+    else:
+        h = TRAIN_SIZES.get(str(state.get("preset", "")), (256, 256))[1]
+    return [max(32, int(round(h * 1.25 / 32)) * 32), h]
+
+
 def run(cfg: ExportWeightsConfig) -> int:
     import json
 
@@ -91,6 +111,7 @@ def run(cfg: ExportWeightsConfig) -> int:
         "stage": str(state.get("stage_name", "")),
         "preset": str(state.get("preset", "")),
     }
+    provenance["input_size"] = _inference_size(state)
     if "val" in state:
         provenance["validation"] = {k: float(v) for k, v in dict(state["val"]).items()}
     if "config" in state:

@@ -41,8 +41,9 @@ class PredictConfig:
     """Where the networks run."""
     dtype: Literal["float32", "float64"] = "float32"
     """Network and geometry precision (images are preprocessed in float32, as the official)."""
-    size: str = "320x256"
-    """Network input WIDTHxHEIGHT (multiples of 32)."""
+    size: str | None = None
+    """Network input WIDTHxHEIGHT (multiples of 32). Default: the input size stored in the weights' provenance
+    (``input_size``, e.g. the small bundled models' 160x128), else 320x256 (the paper's)."""
     crop: bool = False
     """Centre-crop images to the network aspect ratio before resizing (depth PNGs and metrics then cover the
     cropped region)."""
@@ -86,6 +87,14 @@ def resolve_weights(weights: Path | None, network: str | None) -> tuple[Path, st
     return Path(weights), meta["network"], meta
 
 
+def default_input_size(meta: dict) -> str:
+    """The network input size recommended by a weights file (``provenance.input_size``), else ``"320x256"``."""
+    size = meta.get("provenance", {}).get("input_size")
+    if isinstance(size, (list, tuple)) and len(size) == 2:
+        return f"{int(size[0])}x{int(size[1])}"
+    return "320x256"
+
+
 def describe_weights(path: Path, meta: dict) -> str:
     prov = meta.get("provenance", {})
     source = prov.get("source") or prov.get("description") or "unknown provenance"
@@ -101,7 +110,8 @@ def run(cfg: PredictConfig) -> int:
     from videomvs.weights import load_weights
 
     # 1. everything that can be checked without the model, before any output exists
-    size = parse_size(cfg.size)
+    if cfg.size is not None:
+        parse_size(cfg.size)
     if cfg.measurement_frames < 1:
         raise ConfigError(f"--measurement-frames must be at least 1, got {cfg.measurement_frames}")
     if cfg.max_frames is not None and cfg.max_frames < 2:
@@ -117,6 +127,7 @@ def run(cfg: PredictConfig) -> int:
     if cfg.device == "cuda" and not torch.cuda.is_available():
         raise ConfigError("--device cuda was requested but torch sees no CUDA device")
     weights_path, network, meta = resolve_weights(cfg.weights, cfg.network)
+    size = parse_size(cfg.size or default_input_size(meta))
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
 
