@@ -29,6 +29,8 @@ class ExportWeightsConfig:
     """Store floating-point tensors as float16 (half the size; predict loads them back as float32)."""
     overwrite: bool = False
     """Replace --out if it exists."""
+    note: str | None = None
+    """Free text stored as provenance 'note' (e.g. how far the run got and how good it is)."""
 
 
 BEST_ORDER: tuple[str, ...] = ("cell_finetune", "everything", "fpn_encoder", "cell_decoder", "all", "backbone_frozen")
@@ -112,6 +114,8 @@ def run(cfg: ExportWeightsConfig) -> int:
         "preset": str(state.get("preset", "")),
     }
     provenance["input_size"] = _inference_size(state)
+    if cfg.note:
+        provenance["note"] = cfg.note
     if "val" in state:
         provenance["validation"] = {k: float(v) for k, v in dict(state["val"]).items()}
     if "config" in state:

@@ -98,7 +98,13 @@ def default_input_size(meta: dict) -> str:
 def describe_weights(path: Path, meta: dict) -> str:
     prov = meta.get("provenance", {})
     source = prov.get("source") or prov.get("description") or "unknown provenance"
-    return f"{path} ({meta['network']}net; {source})"
+    details = []
+    if "step" in prov:
+        details.append(f"step {prov['step']}" + (f", stage {prov['stage']}" if prov.get("stage") else ""))
+    if prov.get("preset"):
+        details.append(f"preset {prov['preset']}")
+    text = f"{path} ({meta['network']}net; {source}{'; ' + ', '.join(details) if details else ''})"
+    return text + (f"\n  note: {prov['note']}" if prov.get("note") else "")
 
 
 def run(cfg: PredictConfig) -> int:
