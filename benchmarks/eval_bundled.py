@@ -2,7 +2,7 @@
 """Measure weights (by default the bundled pair and fusion models) on held-out synthetic scenes and on the real
 HoloLens scene, next to constant-depth predictors; prints markdown tables and writes them to --out.
 
-    .venv/bin/python benchmarks/eval_bundled.py [--pair W] [--fusion W] [--size 320x256] [--out eval-bundled]
+    .venv/bin/python benchmarks/eval_bundled.py [--pair W] [--fusion W] [--size WxH] [--out eval-bundled]
 
 Held-out synthetic scenes use seeds ≥ 900000 (training uses seeds below 1000 and validation 1000000+). The HoloLens
 scene is never used for training or tuning. Constant baselines: every pixel at the median ground-truth depth of its
@@ -23,7 +23,7 @@ import torch
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "src"))
 
-from videomvs.commands.predict import resolve_weights  # noqa: E402
+from videomvs.commands.predict import default_input_size, parse_size, resolve_weights  # noqa: E402
 from videomvs.data.scene import load_scene  # noqa: E402
 from videomvs.metrics import METRIC_NAMES, depth_metrics, mean_metrics  # noqa: E402
 from videomvs.online import OnlineDepthPredictor, predict_scene  # noqa: E402
@@ -72,7 +72,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--pair", type=Path, default=None, help="pair weights (default: bundled)")
     ap.add_argument("--fusion", type=Path, default=None, help="fusion weights (default: bundled)")
-    ap.add_argument("--size", default="320x256", help="network input WxH")
+    ap.add_argument("--size", default=None, help="network input WxH (default: each weights file's stored input size)")
     ap.add_argument("--hololens", type=Path, default=REPO.parent / "shared" / "data" / "hololens-000")
     ap.add_argument("--hololens-frames", type=int, default=None, help="first N HoloLens frames (default: all)")
     ap.add_argument("--synthetic-seeds", type=int, nargs="*", default=[900000, 900001, 900002])
@@ -83,8 +83,12 @@ def main() -> int:
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
-    size = tuple(int(v) for v in args.size.lower().split("x"))
-    weights = {net: resolve_weights(getattr(args, net), net)[0] for net in ("pair", "fusion")}
+    resolved = {net: resolve_weights(getattr(args, net), net) for net in ("pair", "fusion")}
+    weights = {net: r[0] for net, r in resolved.items()}
+    sizes = {net: parse_size(args.size or default_input_size(r[2])) for net, r in resolved.items()}
+    if len(set(sizes.values())) != 1:
+        raise SystemExit(f"the pair and fusion weights want different input sizes {sizes}; pass --size")
+    size = sizes["pair"]
     datasets = {f"synthetic-{s}": synthetic_scene(s, args.synthetic_frames, args.cache) for s in args.synthetic_seeds}
     datasets["hololens-000"] = args.hololens
     out: dict = {"size": list(size), "weights": {k: str(v) for k, v in weights.items()}, "scenes": {}}
