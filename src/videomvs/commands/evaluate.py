@@ -2,21 +2,16 @@
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any
 
 import tyro
 
-from videomvs.errors import VideomvsError
+# one reader of prediction folders for every command (fuse and video use it too)
+from videomvs.recon.predictions import PREDICTIONS_FILE, PredictionsError, load_predictions  # noqa: F401
 
-PREDICTIONS_FILE = "predictions.npz"
 METRICS_FILE = "metrics.json"
-
-
-class PredictionsError(VideomvsError):
-    """A predictions file is missing or malformed."""
 
 
 @dataclass
@@ -37,53 +32,6 @@ class EvaluateConfig:
     """Ignore ground truth nearer than this (metres), 0.5 as the official evaluation."""
 
 
-def load_predictions(path: Path) -> tuple[list[str], Any]:
-    """Read ``predictions.npz``.
-
-    Returns:
-        ``(names, depth)`` with ``depth`` a ``(P, H, W)`` float32 array in metres.
-
-    Raises:
-        PredictionsError: if the file is missing, unreadable, or lacks consistent ``names`` / ``depth`` arrays.
-    """
-    import zipfile
-
-    import numpy as np
-
-    if not path.is_file():
-        raise PredictionsError(f"{path}: predictions file does not exist (run videomvs predict first)")
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            missing = [k for k in ("names", "depth") if k not in data.files]
-            if missing:
-                raise PredictionsError(f"{path}: missing array(s) {', '.join(missing)} (found {', '.join(data.files)})")
-            names_arr = data["names"]
-            depth = data["depth"]
-    except PredictionsError:
-        raise
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
-        raise PredictionsError(f"{path}: not a readable .npz file ({exc})") from None
-    if names_arr.ndim != 1 or names_arr.dtype.kind not in "US":
-        raise PredictionsError(f"{path}: 'names' must be a 1-D string array, got {names_arr.dtype} {names_arr.shape}")
-    if depth.ndim != 3:
-        raise PredictionsError(f"{path}: 'depth' must have shape (P, H, W), got {depth.shape}")
-    if len(names_arr) != len(depth):
-        raise PredictionsError(f"{path}: {len(names_arr)} names but {len(depth)} depth maps")
-    names = [str(n.decode() if isinstance(n, bytes) else n) for n in names_arr]
-    return names, depth.astype(np.float32, copy=False)
-
-
-def _crop_xy(path: Path) -> tuple[int, int]:
-    """The ``crop_xy`` that ``videomvs predict --crop`` stored (0, 0 when absent)."""
-    import numpy as np
-
-    with np.load(path, allow_pickle=False) as data:
-        if "crop_xy" not in data.files:
-            return 0, 0
-        crop = data["crop_xy"]
-    return int(crop[0]), int(crop[1])
-
-
 def evaluate_directory(
     pred_dir: Path, scene_dir: Path, *, min_depth: float = 0.5, max_depth: Annotated[float | None, tyro.conf.arg(metavar="X")] = None
 ) -> dict[str, Any]:
@@ -99,7 +47,8 @@ def evaluate_directory(
     from videomvs.data.scene import load_scene, read_depth_m
     from videomvs.metrics import evaluate_predictions
 
-    names, depth = load_predictions(Path(pred_dir) / PREDICTIONS_FILE)
+    preds = load_predictions(pred_dir)
+    names, depth = preds.names, preds.depth
     scene = load_scene(scene_dir, require_depth=True, check_files=False)
     index = {name: i for i, name in enumerate(scene.names)}
     unknown = [n for n in names if n not in index]
@@ -110,7 +59,7 @@ def evaluate_directory(
         )
     assert scene.depth_paths is not None
     gts = [read_depth_m(scene.depth_paths[index[n]]) for n in names]
-    crop_x, crop_y = _crop_xy(Path(pred_dir) / PREDICTIONS_FILE)
+    crop_x, crop_y = preds.crop_xy
     if crop_x or crop_y:  # predictions made with --crop cover the centre region only
         gts = [g[crop_y:g.shape[0] - crop_y, crop_x:g.shape[1] - crop_x] for g in gts]
     try:
@@ -121,26 +70,16 @@ def evaluate_directory(
         raise PredictionsError(f"{Path(pred_dir) / PREDICTIONS_FILE}: {exc}") from None
 
 
-def _json_safe(obj: Any) -> Any:
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    if isinstance(obj, dict):
-        return {k: _json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, list):
-        return [_json_safe(v) for v in obj]
-    return obj
-
-
 def run(cfg: EvaluateConfig) -> int:
     from videomvs.errors import ConfigError
-    from videomvs.io_utils import write_json_atomic
+    from videomvs.io_utils import json_safe, write_json_atomic
     from videomvs.metrics import format_table
 
     if cfg.max_depth is not None and cfg.max_depth <= cfg.min_depth:
         raise ConfigError(f"--max-depth {cfg.max_depth} must be larger than --min-depth {cfg.min_depth}")
     result = evaluate_directory(cfg.dir, cfg.scene, min_depth=cfg.min_depth, max_depth=cfg.max_depth)
     out = cfg.dir / METRICS_FILE
-    write_json_atomic(out, _json_safe(result))
+    write_json_atomic(out, json_safe(result))
     print(format_table(result["mean"]))
     print(f"{result['n_scored']} of {result['n_frames']} frames scored; wrote {out}")
     return 0

@@ -209,8 +209,7 @@ def _finish(cfg, scene, predictor, index_lines, recording, out, predictions, use
             weights_path, network, meta) -> None:
     import numpy as np
 
-    from videomvs.commands.evaluate import _json_safe
-    from videomvs.io_utils import save_npz_atomic, write_json_atomic, write_text_atomic
+    from videomvs.io_utils import json_safe, save_npz_atomic, write_json_atomic, write_text_atomic
     from videomvs.metrics import evaluate_predictions, format_table
 
     lost_seen = 0
@@ -248,7 +247,7 @@ def _finish(cfg, scene, predictor, index_lines, recording, out, predictions, use
         cx, cy = predictor.preprocessor.crop_x, predictor.preprocessor.crop_y
         gts = [_crop(scene.depth(p.index), cx, cy) for p in predictions]
         result = evaluate_predictions(list(depth), gts, names=list(names), max_depth=cfg.max_depth)
-        write_json_atomic(out / "metrics.json", _json_safe(result))
+        write_json_atomic(out / "metrics.json", json_safe(result))
         print(format_table(result["mean"]))
     if recording is not None:
         recording.close()

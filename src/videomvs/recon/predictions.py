@@ -31,12 +31,15 @@ class Predictions:
         depth: P×H×W float32 depth in metres (0 = no value).
         K: 3×3 float64 intrinsics at the depth maps' resolution.
         world_T_cam: P×4×4 float64 camera-to-world poses used for the predictions.
+        crop_xy: pixels ``videomvs predict --crop`` removed on the left/right and top/bottom of the original
+            images ((0, 0) without crop): the predictions cover that centre region.
     """
 
     names: list[str]
     depth: np.ndarray
     K: np.ndarray
     world_T_cam: np.ndarray
+    crop_xy: tuple[int, int] = (0, 0)
 
     def __len__(self) -> int:
         return len(self.names)
@@ -57,7 +60,7 @@ def load_predictions(pred_dir: str | os.PathLike) -> Predictions:
     if not Path(pred_dir).is_dir():
         raise PredictionsError(f"{pred_dir}: prediction folder does not exist (write it with 'videomvs predict')")
     if not path.is_file():
-        raise PredictionsError(f"{path}: no predictions file (write it with 'videomvs predict SCENE --out DIR')")
+        raise PredictionsError(f"{path}: predictions file does not exist (write it with 'videomvs predict SCENE --out DIR')")
     try:
         with np.load(path, allow_pickle=False) as npz:
             missing = [k for k in ("names", "depth", "K", "world_T_cam") if k not in npz.files]
@@ -65,6 +68,7 @@ def load_predictions(pred_dir: str | os.PathLike) -> Predictions:
                 raise PredictionsError(f"{path}: missing array(s) {', '.join(missing)} "
                                        "(expected names, depth, K, world_T_cam)")
             names, depth, K, poses = npz["names"], npz["depth"], npz["K"], npz["world_T_cam"]
+            crop = npz["crop_xy"] if "crop_xy" in npz.files else np.zeros(2, np.int64)
     except PredictionsError:
         raise
     except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
@@ -88,4 +92,5 @@ def load_predictions(pred_dir: str | os.PathLike) -> Predictions:
         depth=np.asarray(depth, dtype=np.float32),
         K=np.asarray(K, dtype=np.float64),
         world_T_cam=np.asarray(poses, dtype=np.float64),
+        crop_xy=(int(crop[0]), int(crop[1])),
     )
