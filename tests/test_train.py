@@ -522,3 +522,51 @@ def test_fusion_stages_stop_resume_bit_exact_and_export(synth_root: Path, tmp_pa
     assert cli_main(["predict", str(synth_root / "scene4"), "--out", str(pred), "--weights", str(out),
                      "--size", "64x64", "--max-frames", "12", "--no-progress"]) == 0
     assert (pred / "predictions.npz").is_file()
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# learning-rate schedule and continuing a pair network
+
+
+def test_stage_lr_cosine_hand_worked() -> None:
+    from videomvs.train.stages import Stage, stage_lr
+
+    stage = Stage("all", 11, 1e-3, ("encoder",))
+    assert [stage_lr(stage, s) for s in (0, 5, 10)] == [1e-3] * 3  # constant = the paper
+    # warm-up over 2 steps, then a half cosine over the 8 remaining step gaps down to 0.1 × lr
+    lrs = [stage_lr(stage, s, "cosine", warmup_steps=2, min_factor=0.1) for s in range(11)]
+    assert lrs[0] == pytest.approx(0.5e-3) and lrs[1] == pytest.approx(1e-3) and lrs[2] == pytest.approx(1e-3)
+    assert lrs[6] == pytest.approx(1e-3 * (0.1 + 0.9 * 0.5))  # half-way: cos(pi / 2) = 0
+    assert lrs[10] == pytest.approx(1e-4)
+    assert all(a >= b for a, b in zip(lrs[2:], lrs[3:]))
+    with pytest.raises(ValueError, match="schedule"):
+        stage_lr(stage, 0, "linear")
+
+
+def test_pair_init_from_and_cosine_schedule_cli(synth_root: Path, tmp_path: Path) -> None:
+    from videomvs.weights import save_weights
+
+    first, second = tmp_path / "first", tmp_path / "second"
+    common = [*TINY_ARGS, *_data_args(synth_root), "--freeze-backbone-steps", "0", "--batch-size", "1",
+              "--preview-every", "0"]
+    assert cli_main(["train", "pair", "--out", str(first), *common, "--steps", "2", "--seed", "1"]) == 0
+    start = ckpt_io.load_checkpoint(ckpt_io.latest_checkpoint(first))["model"]
+    assert cli_main(["train", "pair", "--out", str(second), *common, "--steps", "5", "--init-from", str(first),
+                     "--lr", "1e-3", "--lr-schedule", "cosine", "--warmup-steps", "2", "--lr-min-factor", "0.2",
+                     "--ckpt-every", "1", "--keep-checkpoints", "9"]) == 0
+    lrs = [m["lr"] for m in _metrics(second) if m["split"] == "train"]
+    assert lrs == pytest.approx([5e-4, 1e-3, 1e-3, 6e-4, 2e-4])
+    saved = json.loads((second / "config.json").read_text())
+    assert saved["config"]["init_from"] == str(first) and saved["config"]["lr_schedule"] == "cosine"
+    # after one small step the weights are those of the first run, not the run's own seed-0 initialisation
+    after_one = ckpt_io.load_checkpoint(ckpt_io.step_checkpoint_path(second, 1))["model"]
+    torch.manual_seed(0)
+    own_init = build_network("pair", **saved["resolved"]["arch"]).state_dict()
+    key = "encoder.block0.down.0.weight"
+    assert (after_one[key] - start[key]).abs().max() < 0.01
+    assert (after_one[key] - own_init[key]).abs().max() > 0.05
+    # a fusion network cannot seed a pair network
+    fusion_file = tmp_path / "fusion.safetensors"
+    save_weights(build_network("fusion", **saved["resolved"]["arch"]), fusion_file, provenance={"note": "test"})
+    with pytest.raises(Exception, match="a pair network can only start from a pair network"):
+        ckpt_io.load_initial_weights(build_network("pair", **saved["resolved"]["arch"]), fusion_file)

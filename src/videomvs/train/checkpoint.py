@@ -232,14 +232,25 @@ def resolve_init_path(path: str | os.PathLike) -> Path:
 
 
 def load_initial_weights(model: torch.nn.Module, path: str | os.PathLike, *, include_decoder: bool = False) -> str:
-    """Initialise a fusion network from a pair or fusion network (run folder, checkpoint or weights file).
+    """Initialise a network from a pair or fusion network (run folder, checkpoint or weights file).
 
-    From a pair network: the feature extractor, FPN and encoder (and the decoder with ``include_decoder``); from
-    a fusion network: everything. Returns a one-line description of what was loaded.
+    A fusion network from a pair network takes the feature extractor, FPN and encoder (and the decoder with
+    ``include_decoder``); from a fusion network, everything. A pair network takes everything from a pair network.
+    Returns a one-line description of what was loaded.
+
+    Raises:
+        WeightsError: keys or shapes that do not fit (e.g. a fusion network into a pair network).
     """
+    from videomvs.models.networks import FusionNet
+
     source = resolve_init_path(path)
     state, network = _read_state(source)
     own = list(model.state_dict())
+    if not isinstance(model, FusionNet):
+        if network not in ("pair", None):
+            raise WeightsError(f"{source} holds a {network} network; a pair network can only start from a pair network")
+        _copy_keys(model, state, own, str(source))
+        return f"everything from {source} ({network or 'unknown'} network, {len(own)} tensors)"
     if network == "fusion":
         keys = own
     else:

@@ -153,7 +153,15 @@ class TrainConfigBase:
     batch_size: int = 4
     """Samples per step and process (under torchrun the global batch is this times the number of processes)."""
     lr: float = 1e-4
-    """Adam learning rate (constant)."""
+    """Adam learning rate (the peak of --lr-schedule)."""
+    lr_schedule: Literal["constant", "cosine"] = "constant"
+    """Learning rate within each stage: constant (the paper), or cosine = a linear warm-up over --warmup-steps,
+    then a half-cosine decay to --lr-min-factor times the stage's rate at the stage's last step (for runs with a
+    fixed budget; the rate is a function of the step, so resumes stay bit-exact as long as --steps is kept)."""
+    warmup_steps: int = 0
+    """Linear warm-up steps at the start of each stage (cosine schedule only)."""
+    lr_min_factor: float = 0.05
+    """Final learning rate of a cosine stage, as a fraction of its rate."""
     betas: tuple[float, float] = (0.9, 0.999)
     """Adam betas."""
     weight_decay: float = 0.0
@@ -203,6 +211,10 @@ class TrainConfigBase:
             raise ConfigError(f"--batch-size must be >= 1, got {self.batch_size}")
         if not self.lr > 0:
             raise ConfigError(f"--lr must be positive, got {self.lr}")
+        if self.warmup_steps < 0:
+            raise ConfigError("--warmup-steps must be >= 0")
+        if not 0.0 <= self.lr_min_factor <= 1.0:
+            raise ConfigError(f"--lr-min-factor must be in [0, 1], got {self.lr_min_factor}")
         for name in ("log_every", "ckpt_every"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"--{name.replace('_', '-')} must be >= 1")
@@ -244,6 +256,10 @@ class PairTrainConfig(TrainConfigBase):
     backbone_weights: Optional[Path] = None
     """Initial MnasNet weights: a torchvision mnasnet1_0 state dict (.pth, ImageNet) or a videomvs .safetensors
     file (the paper starts from PyTorch's ImageNet weights)."""
+    init_from: Optional[Path] = None
+    """Initial weights of the whole pair network: a pair run folder (its newest checkpoint), a checkpoint .pt or a
+    .safetensors file (continues an earlier run with a new configuration; the optimiser starts fresh). Applied
+    before --backbone-weights."""
     two_way: bool = True
     """Predict both images of a pair as the reference in turn."""
     flip_augmentation: bool = True

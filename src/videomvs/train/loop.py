@@ -63,6 +63,7 @@ from videomvs.train.stages import (
     locate_step,
     make_optimizer,
     set_train_mode,
+    stage_lr,
     stage_start,
     stages_for,
     trainable_count,
@@ -414,8 +415,10 @@ def build_model(cfg: AnyTrainConfig) -> PairNet:
 
 
 def initialise_weights(model: PairNet, cfg: AnyTrainConfig) -> list[str]:
-    """Apply ``--backbone-weights`` (pair) or ``--init-from`` (fusion); returns what was loaded, one line each."""
+    """Apply ``--init-from`` and ``--backbone-weights`` (pair) or ``--init-from`` (fusion); returns what was loaded, one line each."""
     notes = []
+    if isinstance(cfg, PairTrainConfig) and cfg.init_from is not None:
+        notes.append(ckpt_io.load_initial_weights(model, cfg.init_from))
     if isinstance(cfg, PairTrainConfig) and cfg.backbone_weights is not None:
         n = ckpt_io.load_backbone_weights(model, cfg.backbone_weights)
         notes.append(f"MnasNet weights ({n} tensors) from {cfg.backbone_weights}")
@@ -657,6 +660,9 @@ def _train(cfg: AnyTrainConfig, resuming: bool, run: Path, dist_info: DistInfo) 
                 set_train_mode(model, stage, freeze_bn=cfg.freeze_bn)
                 t_last = time.perf_counter()
                 for s in range(done_in_stage, stage.steps):
+                    lr_now = stage_lr(stage, s, cfg.lr_schedule, cfg.warmup_steps, cfg.lr_min_factor)
+                    for group in optimizer.param_groups:
+                        group["lr"] = lr_now
                     batch = _to_device(next(batches), device)
                     loss, info = wrapped(batch["images"], batch["depths"], batch["world_T_cam"], batch["K"],
                                          _flips(cfg, global_step, dist_info.rank))
@@ -695,9 +701,9 @@ def _train(cfg: AnyTrainConfig, resuming: bool, run: Path, dist_info: DistInfo) 
                         loss_mean, l1_mean = _all_reduce_mean([loss_value, l1], dist_info, device)
                         now = time.perf_counter()
                         log.scalars(global_step, {"train/loss": loss_mean, "train/l1_inv_full": l1_mean,
-                                                  "train/lr": stage.lr, "train/sec_per_step": now - t_last},
+                                                  "train/lr": lr_now, "train/sec_per_step": now - t_last},
                                     {"split": "train", "stage": stage.name, "loss": loss_mean, "l1_inv_full": l1_mean,
-                                     "lr": stage.lr})
+                                     "lr": lr_now})
                         t_last = now
                     if cfg.preview_every and global_step % cfg.preview_every == 0 and dist_info.is_main:
                         log.image(f"preview/{stage.name}", preview_image(

@@ -17,6 +17,7 @@ change either (the official scripts left frozen modules in train mode).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Iterator, Literal
 
@@ -151,3 +152,23 @@ def make_optimizer(params: list[nn.Parameter], stage: Stage, betas: tuple[float,
                    ) -> torch.optim.Adam:
     """Adam over ``params`` at the stage's learning rate."""
     return torch.optim.Adam(params, lr=stage.lr, betas=tuple(betas), weight_decay=weight_decay)
+
+
+def stage_lr(stage: Stage, step_in_stage: int, schedule: str = "constant", warmup_steps: int = 0,
+             min_factor: float = 0.05) -> float:
+    """Learning rate of the optimiser step that follows ``step_in_stage`` finished steps of ``stage``.
+
+    ``constant``: ``stage.lr``. ``cosine``: linear warm-up from ``stage.lr / warmup_steps`` over ``warmup_steps``,
+    then a half cosine from ``stage.lr`` down to ``min_factor * stage.lr`` at the stage's last step.
+    """
+    if schedule == "constant":
+        return stage.lr
+    if schedule != "cosine":
+        raise ValueError(f"unknown learning-rate schedule {schedule!r}")
+    s = int(step_in_stage)
+    warm = min(int(warmup_steps), max(stage.steps - 1, 0))
+    if s < warm:
+        return stage.lr * (s + 1) / warm
+    span = max(stage.steps - 1 - warm, 1)
+    t = min(max((s - warm) / span, 0.0), 1.0)
+    return stage.lr * (min_factor + (1.0 - min_factor) * 0.5 * (1.0 + math.cos(math.pi * t)))
