@@ -2,7 +2,7 @@
 """Measure weights (by default the bundled pair and fusion models) on held-out synthetic scenes and on the real
 HoloLens scene, next to constant-depth predictors; prints markdown tables and writes them to --out.
 
-    .venv/bin/python benchmarks/eval_bundled.py [--pair W] [--fusion W] [--size WxH] [--out eval-bundled]
+    .venv/bin/python benchmarks/eval_bundled.py [--pair W] [--fusion W] [--size WxH] [--device cuda] [--out DIR]
 
 Held-out synthetic scenes use seeds ≥ 900000 (training uses seeds below 1000 and validation 1000000+). The HoloLens
 scene is never used for training or tuning. Constant baselines: every pixel at the median ground-truth depth of its
@@ -39,10 +39,11 @@ def synthetic_scene(seed: int, frames: int, cache: Path) -> Path:
     return path
 
 
-def evaluate(weights: Path, scene_dir: Path, size: tuple[int, int], max_frames: int | None) -> dict:
-    model = load_weights(weights)
+def evaluate(weights: Path, scene_dir: Path, size: tuple[int, int], max_frames: int | None,
+             device: str = "cpu") -> dict:
+    model = load_weights(weights).to(device)
     scene = load_scene(scene_dir, check_files=False, max_frames=max_frames)
-    predictor = OnlineDepthPredictor(model, scene.K, scene.image_size, network_size=size)
+    predictor = OnlineDepthPredictor(model, scene.K, scene.image_size, network_size=size, device=device)
     rows, const_frame, preds_gts = [], [], []
     start = time.perf_counter()
     for pred in predict_scene(predictor, scene, progress=False):
@@ -80,6 +81,7 @@ def main() -> int:
     ap.add_argument("--cache", type=Path, default=REPO / ".cache" / "eval-bundled")
     ap.add_argument("--out", type=Path, default=Path("eval-bundled"))
     ap.add_argument("--threads", type=int, default=None)
+    ap.add_argument("--device", default="cpu", help="torch device the networks run on (e.g. cuda)")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -96,7 +98,7 @@ def main() -> int:
     pooled: dict[str, dict[str, list]] = {"synthetic": {}, "hololens-000": {}}
     for name, path in datasets.items():
         frames = args.hololens_frames if name == "hololens-000" else None
-        res = {net: evaluate(w, path, size, frames) for net, w in weights.items()}
+        res = {net: evaluate(w, path, size, frames, args.device) for net, w in weights.items()}
         out["scenes"][name] = res
         rows = {"pair": res["pair"]["model"], "fusion": res["fusion"]["model"],
                 "constant (frame median GT)": res["fusion"]["const_frame_median"],
