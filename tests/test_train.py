@@ -3,6 +3,7 @@ to end on tiny synthetic data (loss goes down on a fixed batch, bit-exact resume
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import signal
@@ -570,3 +571,65 @@ def test_pair_init_from_and_cosine_schedule_cli(synth_root: Path, tmp_path: Path
     save_weights(build_network("fusion", **saved["resolved"]["arch"]), fusion_file, provenance={"note": "test"})
     with pytest.raises(Exception, match="a pair network can only start from a pair network"):
         ckpt_io.load_initial_weights(build_network("pair", **saved["resolved"]["arch"]), fusion_file)
+
+
+def test_cost_volume_matching_loss_hand_worked() -> None:
+    from videomvs.geometry.planes import depth_planes
+    from videomvs.train.loss import cost_volume_matching_loss
+
+    n = 8
+    planes = depth_planes(n, 0.25, 20.0).double()
+    # ground truth exactly on plane 3 at every pixel; a peak there scores low, a peak elsewhere high
+    gt = torch.full((1, 1, 4, 4), float(planes[3]))
+    peak_right, peak_wrong = torch.zeros(1, n, 4, 4), torch.zeros(1, n, 4, 4)
+    peak_right[:, 3], peak_wrong[:, 6] = 5.0, 5.0
+    right = cost_volume_matching_loss(peak_right, gt, 0.25, 20.0)
+    wrong = cost_volume_matching_loss(peak_wrong, gt, 0.25, 20.0)
+    # standardised peak: z = 5 / std over 8 values with one 5 (unbiased) -> cross-entropy by hand
+    z = (peak_right[0, :, 0, 0] - peak_right[0, :, 0, 0].mean()) / (peak_right[0, :, 0, 0].std() + 1e-5)
+    expected = -torch.log_softmax(3.0 * z, 0)[3]
+    assert float(right) == pytest.approx(float(expected), rel=1e-2) and float(wrong) > 5.0
+    # the loss does not depend on the scale of the scores
+    assert float(cost_volume_matching_loss(10 * peak_right, gt, 0.25, 20.0)) == pytest.approx(float(right), rel=1e-3)
+    # half-way between planes 2 and 3 in inverse depth: the target is split evenly
+    inv = 0.5 * (1 / planes[2] + 1 / planes[3])
+    mid = torch.full((1, 1, 4, 4), float(1 / inv))
+    two = torch.zeros(1, n, 4, 4)
+    two[:, 2], two[:, 3] = 5.0, 5.0
+    one = torch.zeros(1, n, 4, 4)
+    one[:, 3] = 5.0
+    assert float(cost_volume_matching_loss(two, mid, 0.25, 20.0)) < float(cost_volume_matching_loss(one, mid, 0.25, 20.0))
+    # no valid pixel (no ground truth, or outside the planes) -> 0
+    assert float(cost_volume_matching_loss(peak_right, torch.zeros(1, 1, 4, 4), 0.25, 20.0)) == 0.0
+    assert float(cost_volume_matching_loss(peak_right, torch.full((1, 1, 4, 4), 50.0), 0.25, 20.0)) == 0.0
+    with pytest.raises(ValueError, match="cost_bdhw"):
+        cost_volume_matching_loss(torch.zeros(1, 1, 4, 4), gt, 0.25, 20.0)
+
+
+def test_cost_loss_weight_trains_the_features_through_the_cost_volume() -> None:
+    torch.manual_seed(0)
+    model = build_network("pair", **TINY_ARCH).eval()  # BatchNorm statistics independent of how frames are batched
+    images = torch.randn(2, 2, 3, 64, 64)
+    depths = torch.rand(2, 2, 1, 64, 64) * 3 + 1
+    poses = torch.eye(4).repeat(2, 2, 1, 1)
+    poses[:, 1, 0, 3] = 0.2
+    K = torch.tensor([[50.0, 0, 32], [0, 50.0, 32], [0, 0, 1]]).repeat(2, 1, 1)
+    plain, _ = PairObjective(model)(images, depths, poses, K)
+    with_cost, _ = PairObjective(model, cost_loss_weight=0.5)(images, depths, poses, K)
+    assert float(with_cost) > float(plain)
+    assert float(with_cost) - float(plain) == pytest.approx(sum(float(PairObjective(
+        model, cost_loss_weight=0.5).cost_loss(model.cost_volume(model.features(images[:, r])[0],
+        [model.features(images[:, 1 - r])[0]], poses[:, r], [poses[:, 1 - r]], K), depths[:, r])) for r in (0, 1)),
+        rel=1e-4)
+    # the extra term alone: gradients reach the feature extractor, not the decoder
+    model.zero_grad()
+    extra = PairObjective(model, cost_loss_weight=0.5).cost_loss(
+        model.cost_volume(model.features(images[:, 0])[0], [model.features(images[:, 1])[0]], poses[:, 0],
+                          [poses[:, 1]], K), depths[:, 0])
+    extra.backward()
+    grads = {n.split(".")[0]: p.grad for n, p in model.named_parameters() if p.grad is not None}
+    assert "feature_extractor" in grads and float(grads["feature_extractor"].abs().sum()) > 0
+    assert "decoder" not in grads and "encoder" not in grads
+    with pytest.raises(ConfigError, match="cost-loss-weight"):
+        PairTrainConfig(out=Path("x"), cost_loss_weight=-1.0, data=dataclasses.replace(PairTrainConfig(out=Path("x")).data,
+                        synthetic_train=1)).validate()

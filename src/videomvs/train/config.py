@@ -166,6 +166,11 @@ class TrainConfigBase:
     """Adam betas."""
     weight_decay: float = 0.0
     """Adam weight decay."""
+    cost_loss_weight: float = 0.0
+    """Weight of the cost-volume matching loss added for every cost volume (videomvs.train.loss.
+    cost_volume_matching_loss: cross-entropy of the plane scores against the ground-truth plane). A training aid
+    when MnasNet starts from random weights, where the depth losses alone leave the cost volume unused for a long
+    time; 0 = the paper's loss."""
     grad_clip: Optional[float] = None
     """Clip the gradient norm to this value (None: no clipping, as the paper)."""
     freeze_bn: bool = False
@@ -211,6 +216,8 @@ class TrainConfigBase:
             raise ConfigError(f"--batch-size must be >= 1, got {self.batch_size}")
         if not self.lr > 0:
             raise ConfigError(f"--lr must be positive, got {self.lr}")
+        if self.cost_loss_weight < 0:
+            raise ConfigError(f"--cost-loss-weight must be >= 0, got {self.cost_loss_weight}")
         if self.warmup_steps < 0:
             raise ConfigError("--warmup-steps must be >= 0")
         if not 0.0 <= self.lr_min_factor <= 1.0:

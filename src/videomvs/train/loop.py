@@ -645,7 +645,8 @@ def _train(cfg: AnyTrainConfig, resuming: bool, run: Path, dist_info: DistInfo) 
                     if scaler is not None and state.get("scaler"):
                         scaler.load_state_dict(state["scaler"])
                 objective = make_objective(model, cfg.network, two_way=getattr(cfg, "two_way", True),
-                                           warp=stage.warp, amp_dtype=amp_dtype)
+                                           warp=stage.warp, amp_dtype=amp_dtype,
+                                           cost_loss_weight=cfg.cost_loss_weight)
                 wrapped: torch.nn.Module = objective
                 if dist_info.enabled:
                     from torch.nn.parallel import DistributedDataParallel

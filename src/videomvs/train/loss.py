@@ -73,3 +73,48 @@ def full_resolution_l1_inv(inverse_full_b1hw: torch.Tensor, depth_gt_b1hw: torch
     """Mean ``|1/gt − inverse_pred|`` at full resolution (a logging metric; NaN without valid pixels)."""
     s, n = inverse_depth_l1(inverse_full_b1hw.detach(), depth_gt_b1hw)
     return float(s / n) if float(n) > 0 else float("nan")
+
+
+def cost_volume_matching_loss(
+    cost_bdhw: torch.Tensor,
+    depth_gt_b1hw: torch.Tensor,
+    min_depth: float,
+    max_depth: float,
+    sharpness: float = 3.0,
+) -> torch.Tensor:
+    """Cross-entropy of the plane-sweep cost volume against the ground-truth plane (a training aid, not the paper).
+
+    Each pixel's matching scores are standardised over the planes (zero mean, unit deviation, so the loss does not
+    depend on the feature scale), multiplied by ``sharpness`` and soft-maxed; the target puts weight on the two
+    planes around the ground truth, linearly in inverse depth (plane ``i`` has inverse depth ``1/max_depth +
+    i·(1/min_depth − 1/max_depth)/(D − 1)``, as :func:`videomvs.geometry.depth_planes`). It trains the feature
+    extractor and FPN to match directly, which the depth losses alone do slowly when MnasNet starts from random
+    weights. Pixels without ground truth or outside the plane range are ignored.
+
+    Args:
+        cost_bdhw: (B, D, h, w) matching scores (higher = more similar).
+        depth_gt_b1hw: (B, 1, H, W) ground-truth depth in metres (0 / non-finite = none), resized nearest to (h, w).
+        min_depth, max_depth: the plane range.
+        sharpness: factor on the standardised scores.
+    Returns:
+        float32 scalar: mean over the valid pixels (0 when there are none).
+    """
+    if cost_bdhw.dim() != 4 or cost_bdhw.shape[1] < 2:
+        raise ValueError(f"cost_bdhw must be (B, D >= 2, h, w), got {tuple(cost_bdhw.shape)}")
+    n_planes = cost_bdhw.shape[1]
+    gt = resize_depth_nearest(depth_gt_b1hw.float(), tuple(cost_bdhw.shape[-2:]))[:, 0]
+    valid = torch.isfinite(gt) & (gt > 0)
+    inverse = torch.where(valid, 1.0 / torch.where(valid, gt, torch.ones_like(gt)), torch.zeros_like(gt))
+    step = (1.0 / min_depth - 1.0 / max_depth) / (n_planes - 1)
+    position = (inverse - 1.0 / max_depth) / step  # fractional plane index
+    valid = valid & (position >= 0) & (position <= n_planes - 1)
+    position = position.clamp(0.0, n_planes - 1.0)
+    lower = position.floor().clamp(max=n_planes - 2)
+    upper_weight = position - lower
+    cost = cost_bdhw.float()
+    z = (cost - cost.mean(1, keepdim=True)) / (cost.std(1, keepdim=True) + 1e-5)
+    log_p = F.log_softmax(sharpness * z, dim=1)
+    lower_i = lower.long()[:, None]
+    nll = -((1.0 - upper_weight) * log_p.gather(1, lower_i)[:, 0] + upper_weight * log_p.gather(1, lower_i + 1)[:, 0])
+    count = valid.sum()
+    return torch.where(valid, nll, torch.zeros_like(nll)).sum() / count.clamp(min=1).to(torch.float32)

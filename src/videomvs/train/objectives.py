@@ -22,14 +22,23 @@ from torch import nn
 
 from videomvs import geometry
 from videomvs.models import FusionState, PairNet
-from videomvs.train.loss import inverse_depth_l1, multiscale_inverse_depth_loss
+from videomvs.train.loss import cost_volume_matching_loss, inverse_depth_l1, multiscale_inverse_depth_loss
 
 
 class _Objective(nn.Module):
-    def __init__(self, model: PairNet, *, amp_dtype: torch.dtype | None = None) -> None:
+    def __init__(self, model: PairNet, *, amp_dtype: torch.dtype | None = None, cost_loss_weight: float = 0.0
+                 ) -> None:
         super().__init__()
         self.model = model
         self.amp_dtype = amp_dtype
+        self.cost_loss_weight = float(cost_loss_weight)
+
+    def cost_loss(self, cost_bdhw: torch.Tensor, depth_b1hw: torch.Tensor) -> torch.Tensor:
+        """``cost_loss_weight`` × :func:`~videomvs.train.loss.cost_volume_matching_loss` (0 when the weight is 0)."""
+        if self.cost_loss_weight == 0.0:
+            return cost_bdhw.new_zeros((), dtype=torch.float32)
+        arch = self.model.arch
+        return self.cost_loss_weight * cost_volume_matching_loss(cost_bdhw, depth_b1hw, arch.min_depth, arch.max_depth)
 
     def _device_type(self, x: torch.Tensor) -> str:
         return x.device.type
@@ -76,8 +85,9 @@ class PairObjective(_Objective):
         amp_dtype: autocast dtype, or None.
     """
 
-    def __init__(self, model: PairNet, *, two_way: bool = True, amp_dtype: torch.dtype | None = None) -> None:
-        super().__init__(model, amp_dtype=amp_dtype)
+    def __init__(self, model: PairNet, *, two_way: bool = True, amp_dtype: torch.dtype | None = None,
+                 cost_loss_weight: float = 0.0) -> None:
+        super().__init__(model, amp_dtype=amp_dtype, cost_loss_weight=cost_loss_weight)
         self.two_way = two_way
 
     def forward(
@@ -112,6 +122,7 @@ class PairObjective(_Objective):
                 cost = self.model.cost_volume(
                     feats[ref][0].float(), [feats[src][0].float()], world_T_cam[:, ref], [world_T_cam[:, src]], K
                 )
+                loss = loss + self.cost_loss(cost, depths[:, ref])
             ref_feats = feats[ref]
             image = images[:, ref]
             depth = depths[:, ref]
@@ -147,8 +158,8 @@ class FusionObjective(_Objective):
     """
 
     def __init__(self, model: PairNet, *, warp: Literal["gt", "pred"] = "gt",
-                 amp_dtype: torch.dtype | None = None) -> None:
-        super().__init__(model, amp_dtype=amp_dtype)
+                 amp_dtype: torch.dtype | None = None, cost_loss_weight: float = 0.0) -> None:
+        super().__init__(model, amp_dtype=amp_dtype, cost_loss_weight=cost_loss_weight)
         if warp not in ("gt", "pred"):
             raise ValueError(f"warp must be 'gt' or 'pred', got {warp!r}")
         self.warp = warp
@@ -183,6 +194,7 @@ class FusionObjective(_Objective):
             with self.full_precision(images):
                 cost = self.model.cost_volume(feats[i][0].float(), [feats[i - 1][0].float()], pose,
                                               [world_T_cam[:, i - 1]], K)
+                loss = loss + self.cost_loss(cost, depths[:, i])
             with self.autocast(images):
                 skips, bottom = self.model.encode(feats[i], cost)
             with self.full_precision(images):
@@ -205,10 +217,12 @@ class FusionObjective(_Objective):
 
 
 def make_objective(model: PairNet, network: str, *, two_way: bool = True, warp: str = "gt",
-                   amp_dtype: torch.dtype | None = None) -> _Objective:
-    """The objective of ``network`` (``pair``/``fusion``)."""
+                   amp_dtype: torch.dtype | None = None, cost_loss_weight: float = 0.0) -> _Objective:
+    """The objective of ``network`` (``pair``/``fusion``); ``cost_loss_weight`` > 0 adds the cost-volume matching
+    loss (:func:`~videomvs.train.loss.cost_volume_matching_loss`) of every cost volume."""
     if network == "pair":
-        return PairObjective(model, two_way=two_way, amp_dtype=amp_dtype)
+        return PairObjective(model, two_way=two_way, amp_dtype=amp_dtype, cost_loss_weight=cost_loss_weight)
     if network == "fusion":
-        return FusionObjective(model, warp=warp, amp_dtype=amp_dtype)  # type: ignore[arg-type]
+        return FusionObjective(model, warp=warp, amp_dtype=amp_dtype,  # type: ignore[arg-type]
+                               cost_loss_weight=cost_loss_weight)
     raise ValueError(f"unknown network {network!r}")
