@@ -1,7 +1,11 @@
 #!/usr/bin/env python3
 """Plot training loss and validation abs-rel of one or more run folders (their metrics.jsonl) into a PNG.
 
-    .venv/bin/python benchmarks/plot_training.py RUN [RUN ...] --out docs/images/training_curves.png
+    .venv/bin/python benchmarks/plot_training.py RUN[:LAST] [RUN[:LAST] ...] --out docs/images/training_curves.png
+
+Runs are drawn one after the other on a common step axis (a run continued from another run's checkpoint with
+``--init-from`` follows it); ``RUN:LAST`` keeps a run's rows up to step LAST only (the checkpoint the next run
+started from). The training loss is also drawn smoothed (moving average over ``--smooth`` logged values).
 """
 
 from __future__ import annotations
@@ -20,8 +24,9 @@ def read(run: Path) -> list[dict]:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("runs", type=Path, nargs="+")
+    ap.add_argument("runs", nargs="+", help="run folders, each optionally RUN:LAST_STEP")
     ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--smooth", type=int, default=10, help="moving-average window of the training loss")
     args = ap.parse_args()
     import matplotlib
 
@@ -30,12 +35,19 @@ def main() -> int:
 
     fig, (ax_loss, ax_val) = plt.subplots(1, 2, figsize=(11, 4))
     offset = 0
-    for run in args.runs:
-        rows = read(run)
+    for spec in args.runs:
+        text, _, last = spec.rpartition(":") if spec.rpartition(":")[2].isdigit() else (spec, "", "")
+        run = Path(text)
+        rows = [r for r in read(run) if not last or r["step"] <= int(last)]
         train = [r for r in rows if r.get("split") == "train"]
         val = [r for r in rows if r.get("split") == "val" and "abs_rel" in r]
         steps = [offset + r["step"] for r in train]
-        ax_loss.plot(steps, [r["l1_inv_full"] if "l1_inv_full" in r else r["loss"] for r in train], label=run.name)
+        values = [r["l1_inv_full"] if "l1_inv_full" in r else r["loss"] for r in train]
+        line, = ax_loss.plot(steps, values, alpha=0.25)
+        k = max(1, min(args.smooth, len(values)))
+        if len(values) >= k:
+            smooth = [sum(values[i - k + 1:i + 1]) / k for i in range(k - 1, len(values))]
+            ax_loss.plot(steps[k - 1:], smooth, color=line.get_color(), label=run.name)
         if val:
             ax_val.plot([offset + r["step"] for r in val], [r["abs_rel"] for r in val], "o-", label=run.name)
         offset = max(steps, default=offset)

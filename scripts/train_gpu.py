@@ -82,6 +82,9 @@ class GpuTrainConfig:
     """Peak Adam learning rate of the pair phase and the first three fusion stages."""
     finetune_lr: float = 5e-5
     """Peak learning rate of cell_finetune."""
+    cost_loss_weight: float = 0.2
+    """Weight of the cost-volume matching loss (videomvs train --cost-loss-weight; MnasNet starts from random
+    weights here). 0 = the paper's loss."""
     warmup_fraction: float = 0.03
     """Linear warm-up as a share of each phase's or stage's time."""
     lr_min_factor: float = 0.05
@@ -175,7 +178,7 @@ def run_phase(objective, model, stage, batches, batch_size: int, seconds: float,
 
 def main(cfg: GpuTrainConfig) -> int:
     from videomvs.models import build_network
-    from videomvs.models.presets import TRAIN_SIZES, arch_from_preset
+    from videomvs.models.presets import TRAIN_SIZES, arch_from_preset, inference_size
     from videomvs.synthetic import SyntheticConfig
     from videomvs.train.config import parse_size
     from videomvs.train.device_data import DeviceSyntheticBatches
@@ -231,7 +234,7 @@ def main(cfg: GpuTrainConfig) -> int:
     budget = cfg.minutes * 60.0
     torch.manual_seed(cfg.seed)
     pair = build_network("pair", **arch.to_dict()).to(device)
-    pair_objective = make_objective(pair, "pair", amp_dtype=amp_dtype)
+    pair_objective = make_objective(pair, "pair", amp_dtype=amp_dtype, cost_loss_weight=cfg.cost_loss_weight)
     phases = [run_phase(pair_objective, pair, Stage("all", 1, cfg.lr, MODULE_GROUPS), pairs, cfg.pair_batch,
                         budget * cfg.pair_fraction, cfg.max_pair_steps, cfg, log, 0, True, cfg.lr, device)]
     pair_steps = phases[0]["steps"]
@@ -252,7 +255,8 @@ def main(cfg: GpuTrainConfig) -> int:
                      "everything": MODULE_GROUPS, "cell_finetune": ("cell",)}[name]
         peak = cfg.finetune_lr if name == "cell_finetune" else cfg.lr
         stage = Stage(name, 1, peak, trainable, warp=warp)
-        objective = make_objective(fusion, "fusion", warp=warp, amp_dtype=amp_dtype)
+        objective = make_objective(fusion, "fusion", warp=warp, amp_dtype=amp_dtype,
+                                   cost_loss_weight=cfg.cost_loss_weight)
         max_steps = None if cfg.max_fusion_steps is None else max(1, round(cfg.max_fusion_steps * share))
         result = run_phase(objective, fusion, stage, subsequences, cfg.fusion_batch, fusion_budget * share, max_steps,
                            cfg, log, step, False, peak, device)
@@ -268,7 +272,7 @@ def main(cfg: GpuTrainConfig) -> int:
         "minutes": round(train_seconds / 60.0, 2),
         "scenes": cfg.scenes,
         "train_size": [width, height],
-        "input_size": [max(32, int(round(height * 1.25 / 32)) * 32), height],
+        "input_size": list(inference_size(height)),
         "config": json.loads(json.dumps(asdict(cfg), default=str)),
     }
     pair.eval()

@@ -64,15 +64,11 @@ def select_checkpoint(run: Path, which: str) -> Path:
 
 
 def _inference_size(state: dict) -> list[int]:
-    """Input (width, height) that ``videomvs predict`` uses by default for these weights.
-
-    Training crops to the training size's aspect ratio and resizes (256×256 for the paper); testing keeps the
-    whole frame at the same height and pixel scale, 5:4 like the official 320×256 — so a 128×128-trained model is
-    run at 160×128.
-    """
+    """Input (width, height) that ``videomvs predict`` uses by default for these weights
+    (:func:`videomvs.models.presets.inference_size` of the training height)."""
     import json
 
-    from videomvs.models.presets import TRAIN_SIZES
+    from videomvs.models.presets import TRAIN_SIZES, inference_size
 
     config = json.loads(state["config"]) if "config" in state else {}
     text = (config.get("data") or {}).get("image_size")
@@ -80,7 +76,7 @@ def _inference_size(state: dict) -> list[int]:
         _, h = (int(v) for v in str(text).lower().split("x"))
     else:
         h = TRAIN_SIZES.get(str(state.get("preset", "")), (256, 256))[1]
-    return [max(32, int(round(h * 1.25 / 32)) * 32), h]
+    return list(inference_size(h))
 
 
 def run(cfg: ExportWeightsConfig) -> int:

@@ -47,6 +47,17 @@ TRAIN_SIZES: dict[str, tuple[int, int]] = {
 """(width, height) each preset is trained at (the supplementary's 256×256 for the paper)."""
 
 
+def inference_size(train_height: int) -> tuple[int, int]:
+    """Default prediction input (width, height) for a network trained at ``train_height`` rows.
+
+    Training crops to the training size's aspect ratio and resizes (256×256 for the paper); prediction keeps the
+    whole frame at the same height and pixel scale, 5:4 like the official 320×256, width rounded to a multiple
+    of 32 — so a 128×128-trained model runs at 160×128.
+    """
+    h = int(train_height)
+    return max(32, int(round(h * 1.25 / 32)) * 32), h
+
+
 def preset_names() -> list[str]:
     """The known preset names."""
     return list(PRESETS)
