@@ -223,8 +223,7 @@ def main(cfg: GpuTrainConfig) -> int:
     pairs = DeviceSyntheticBatches(scene_cfgs, 2, device, plane_range=plane_range, seed=cfg.seed,
                                    progress=cfg.progress)
     subsequences = DeviceSyntheticBatches(scene_cfgs, cfg.subsequence_length, device, plane_range=plane_range,
-                                          seed=cfg.seed + 1, progress=False)
-    subsequences.scenes, subsequences._cache = pairs.scenes, pairs._cache  # one set of scenes and one frame cache
+                                          seed=cfg.seed + 1, share_with=pairs)  # same scenes, one frame cache
     build_seconds = time.perf_counter() - t0
     device_name = torch.cuda.get_device_name(device) if device.type == "cuda" else "cpu"
     print(f"train_gpu: {cfg.scenes} scenes ({len(pairs)} pairs, {len(subsequences)} subsequences of "

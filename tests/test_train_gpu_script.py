@@ -116,3 +116,14 @@ def test_train_gpu_script_time_budget_and_missing_cuda(tmp_path: Path) -> None:
                                   str(tmp_path / "cuda")], capture_output=True, text=True)
         assert missing.returncode == 2 and "CUDA is not available" in missing.stderr
         assert not (tmp_path / "cuda").exists()
+
+
+def test_device_batches_share_scenes_and_cache() -> None:
+    pairs = DeviceSyntheticBatches(_configs(), 2, "cpu", augmentation=None)
+    subsequences = DeviceSyntheticBatches(_configs(), 3, "cpu", augmentation=None, share_with=pairs)
+    assert subsequences.scenes is pairs.scenes and len(subsequences) != len(pairs)
+    batch = subsequences.batch(0, 2)
+    assert batch["images"].shape == (2, 3, 3, 64, 64)
+    assert sum(len(c) for c in pairs._cache) >= 3  # frames rendered for the subsequences are cached once
+    with pytest.raises(ValueError, match="same scene"):
+        DeviceSyntheticBatches(_configs(2), 2, "cpu", share_with=pairs)

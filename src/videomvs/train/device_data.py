@@ -37,13 +37,16 @@ class DeviceSyntheticBatches:
         seed: seed of the sample order and every augmentation.
         cache_frames: rendered frames kept on the device per scene (0: render every time).
         progress: show a progress bar while the scenes are built.
+        share_with: another instance over the same ``configs`` whose scenes and frame cache this one uses
+            (e.g. pairs and subsequences of one set of scenes) instead of building its own.
     Raises:
         ValueError: no scene, mixed render sizes, or no sample in any scene.
     """
 
     def __init__(self, configs: Sequence, length: int, device: str | torch.device, *,
                  augmentation: Augmentation | None = Augmentation(), plane_range: tuple[float, float] = (0.25, 20.0),
-                 seed: int = 0, cache_frames: int = 100_000, progress: bool = False) -> None:
+                 seed: int = 0, cache_frames: int = 100_000, progress: bool = False,
+                 share_with: DeviceSyntheticBatches | None = None) -> None:
         from tqdm import tqdm
 
         from videomvs.synthetic import SyntheticScene
@@ -60,9 +63,14 @@ class DeviceSyntheticBatches:
         self.plane_range = (float(plane_range[0]), float(plane_range[1]))
         self.seed = int(seed)
         self.cache_frames = int(cache_frames)
-        self.scenes = [SyntheticScene(c, device=self.device, cpu_threads=None)
-                       for c in tqdm(configs, desc="building scenes", unit="scene", disable=not progress or None,
-                                     leave=False)]
+        if share_with is not None:
+            if [s.config for s in share_with.scenes] != list(configs) or share_with.device != self.device:
+                raise ValueError("share_with must hold the same scene configurations on the same device")
+            self.scenes = share_with.scenes
+        else:
+            self.scenes = [SyntheticScene(c, device=self.device, cpu_threads=None)
+                           for c in tqdm(configs, desc="building scenes", unit="scene",
+                                         disable=not progress or None, leave=False)]
         self.samples: list[tuple[int, tuple[int, ...]]] = []
         for s, scene in enumerate(self.scenes):
             poses = np.asarray(scene.world_T_cam, dtype=np.float64)
@@ -70,7 +78,8 @@ class DeviceSyntheticBatches:
             self.samples += [(s, tuple(int(i) for i in idx)) for idx in found]
         if not self.samples:
             raise ValueError(f"no training samples of {self.length} frames in {len(configs)} scene(s)")
-        self._cache: list[dict[int, tuple[torch.Tensor, torch.Tensor]]] = [{} for _ in self.scenes]
+        self._cache: list[dict[int, tuple[torch.Tensor, torch.Tensor]]] = (
+            share_with._cache if share_with is not None else [{} for _ in self.scenes])
         self._mean = torch.tensor(IMAGENET_MEAN_RGB, dtype=torch.float32, device=self.device).view(3, 1, 1)
         self._std = torch.tensor(IMAGENET_STD_RGB, dtype=torch.float32, device=self.device).view(3, 1, 1)
 
