@@ -425,6 +425,23 @@ def scale_interval(
     return float(lo), float(hi)
 
 
+def draw_scale(aug: Augmentation | None, rng: np.random.Generator, gt_range: tuple[float, float] | None,
+               plane_range: tuple[float, float]) -> float:
+    """The geometric scale factor of one sample (1 without scale augmentation).
+
+    Half of the samples use ``aug.scale_range_narrow`` (when set), the others ``aug.scale_range``; the interval is
+    narrowed with :func:`scale_interval` to keep ``gt_range`` (min, max valid ground-truth depth; None = no valid
+    pixel) inside ``plane_range``, then the factor is drawn uniformly from it.
+    """
+    if aug is None or not aug.scale_augmentation:
+        return 1.0
+    interval = aug.scale_range
+    if aug.scale_range_narrow is not None and rng.random() > 0.5:
+        interval = aug.scale_range_narrow
+    lo, hi = interval if gt_range is None else scale_interval(gt_range[0], gt_range[1], interval, *plane_range)
+    return float(rng.uniform(lo, hi))
+
+
 def color_jitter(images_lhw3: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """Random gamma ∈ [0.8, 1.2], contrast ×[0.8, 1.2] and brightness ±0.03 in random order, each clipped to [0, 1].
 
@@ -543,17 +560,9 @@ class TrainingDataset(torch.utils.data.Dataset):
         depths_lhw = np.stack(depths).astype(np.float32)
         poses = np.stack([source.world_T_cam[i] for i in indices]).astype(np.float64)
 
-        scale = 1.0
-        if aug is not None and aug.scale_augmentation:
-            interval = aug.scale_range
-            if aug.scale_range_narrow is not None and rng.random() > 0.5:
-                interval = aug.scale_range_narrow
-            valid = depths_lhw[depths_lhw > 0]
-            if valid.size:
-                lo, hi = scale_interval(float(valid.min()), float(valid.max()), interval, *self.plane_range)
-            else:
-                lo, hi = interval
-            scale = float(rng.uniform(lo, hi))
+        valid = depths_lhw[depths_lhw > 0]
+        gt_range = (float(valid.min()), float(valid.max())) if valid.size else None
+        scale = draw_scale(aug, rng, gt_range, self.plane_range)
         if aug is not None and aug.color_jitter:
             grey = float(images_lhw3.mean()) * RGB_SCALE
             jittered = color_jitter(images_lhw3, rng)  # always draw, so the stream does not depend on the test

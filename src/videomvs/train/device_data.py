@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from videomvs.data.preprocess import IMAGENET_MEAN_RGB, IMAGENET_STD_RGB
-from videomvs.train.data import COLOR_JITTER_GREY_RANGE, Augmentation, crawl_pairs, crawl_subsequences, scale_interval
+from videomvs.train.data import COLOR_JITTER_GREY_RANGE, Augmentation, crawl_pairs, crawl_subsequences, draw_scale
 
 
 class DeviceSyntheticBatches:
@@ -129,16 +129,9 @@ class DeviceSyntheticBatches:
             image_lhw3 = torch.stack([f[0] for f in frames])
             depth_lhw = torch.stack([f[1] for f in frames])
             world_T_cam = torch.from_numpy(np.stack([self.scenes[scene].world_T_cam[i] for i in indices]))
-            scale = 1.0
-            if aug is not None and aug.scale_augmentation:
-                interval = aug.scale_range
-                if aug.scale_range_narrow is not None and rng.random() > 0.5:
-                    interval = aug.scale_range_narrow
-                valid = depth_lhw[depth_lhw > 0]
-                lo, hi = interval
-                if valid.numel():
-                    lo, hi = scale_interval(float(valid.min()), float(valid.max()), interval, *self.plane_range)
-                scale = float(rng.uniform(lo, hi))
+            valid = depth_lhw[depth_lhw > 0]
+            gt_range = (float(valid.min()), float(valid.max())) if valid.numel() else None
+            scale = draw_scale(aug, rng, gt_range, self.plane_range)
             if aug is not None and aug.color_jitter:
                 image_lhw3 = self._jitter(image_lhw3, rng)
             world_T_cam = world_T_cam.clone()
