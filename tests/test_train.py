@@ -633,3 +633,54 @@ def test_cost_loss_weight_trains_the_features_through_the_cost_volume() -> None:
     with pytest.raises(ConfigError, match="cost-loss-weight"):
         PairTrainConfig(out=Path("x"), cost_loss_weight=-1.0, data=dataclasses.replace(PairTrainConfig(out=Path("x")).data,
                         synthetic_train=1)).validate()
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# BatchNorm statistics
+
+
+def test_recalibrate_batchnorm_is_the_exact_average_and_restores_everything() -> None:
+    from torch import nn
+
+    from videomvs.train.batchnorm import recalibrate_batchnorm
+
+    torch.manual_seed(0)
+    model = nn.Sequential(nn.Conv2d(3, 4, 3), nn.BatchNorm2d(4, momentum=0.0003), nn.ReLU()).eval()
+    conv_before = model[0].weight.clone()
+    batches = [torch.randn(2, 3, 8, 8) * (i + 1) + i for i in range(3)]
+    assert recalibrate_batchnorm(model, model, batches) == 3
+    with torch.no_grad():
+        outs = [model[0](b) for b in batches]
+    means = torch.stack([o.mean((0, 2, 3)) for o in outs]).mean(0)
+    variances = torch.stack([o.permute(1, 0, 2, 3).flatten(1).var(1, unbiased=True) for o in outs]).mean(0)
+    bn = model[1]
+    assert torch.allclose(bn.running_mean, means, atol=1e-5) and torch.allclose(bn.running_var, variances, rtol=1e-4)
+    assert bn.momentum == 0.0003 and not bn.training and not model.training
+    assert torch.equal(model[0].weight, conv_before)
+    # no batch: nothing changes
+    mean = bn.running_mean.clone()
+    assert recalibrate_batchnorm(model, model, []) == 0 and torch.equal(bn.running_mean, mean)
+
+
+def test_bn_recalibration_in_training_and_export(synth_root: Path, tmp_path: Path) -> None:
+    from videomvs.weights import load_weights
+
+    args = [*TINY_ARGS, *_data_args(synth_root, val=True), "--steps", "2", "--freeze-backbone-steps", "0",
+            "--batch-size", "1", "--val-every", "1", "--preview-every", "0"]
+    plain, recal = tmp_path / "plain", tmp_path / "recal"
+    assert cli_main(["train", "pair", "--out", str(plain), *args]) == 0
+    assert cli_main(["train", "pair", "--out", str(recal), *args, "--bn-recalibration-batches", "2"]) == 0
+    # nothing is frozen in pair training: the same losses and weights, only the running statistics differ
+    assert [m["loss"] for m in _metrics(plain) if m["split"] == "train"] == \
+        [m["loss"] for m in _metrics(recal) if m["split"] == "train"]
+    a = ckpt_io.load_checkpoint(ckpt_io.latest_checkpoint(plain))["model"]
+    b = ckpt_io.load_checkpoint(ckpt_io.latest_checkpoint(recal))["model"]
+    key = "feature_extractor.layer1.1.running_mean"
+    assert key in a and torch.equal(a["encoder.block0.down.0.weight"], b["encoder.block0.down.0.weight"])
+    assert not torch.allclose(a[key], b[key])
+    # export --recalibrate-bn re-estimates from the run's data: weights kept, statistics those of the trained run
+    out = tmp_path / "pair.safetensors"
+    assert cli_main(["export-weights", str(plain), "--out", str(out), "--recalibrate-bn", "2"]) == 0
+    exported = load_weights(out).state_dict()
+    assert torch.equal(exported["encoder.block0.down.0.weight"], a["encoder.block0.down.0.weight"])
+    assert torch.allclose(exported[key], b[key], atol=1e-6)  # the same fixed batches as the training option

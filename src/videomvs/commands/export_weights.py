@@ -31,6 +31,10 @@ class ExportWeightsConfig:
     """Replace --out if it exists."""
     note: str | None = None
     """Free text stored as provenance 'note' (e.g. how far the run got and how good it is)."""
+    recalibrate_bn: int = 0
+    """Before exporting, re-estimate every BatchNorm's running statistics over N batches of the run's training
+    data (its saved configuration; no gradient, weights unchanged). Needed for runs whose MnasNet started from
+    random weights without --bn-recalibration-batches (videomvs.train.batchnorm). 0 = export as saved."""
 
 
 BEST_ORDER: tuple[str, ...] = ("cell_finetune", "everything", "fpn_encoder", "cell_decoder", "all", "backbone_frozen")
@@ -79,6 +83,38 @@ def _inference_size(state: dict) -> list[int]:
     return list(inference_size(h))
 
 
+def _recalibrate(model, state: dict, cfg: ExportWeightsConfig) -> int:
+    """Re-estimate ``model``'s BatchNorm statistics over ``cfg.recalibrate_bn`` batches of its run's training data."""
+    import dataclasses
+    import json
+
+    import torch
+
+    from videomvs.train import checkpoint as ckpt_io
+    from videomvs.train.config import FusionTrainConfig, PairTrainConfig, config_from_dict
+    from videomvs.train.loop import build_datasets, recalibrate_bn
+    from videomvs.train.objectives import make_objective
+
+    if "config" in state:
+        saved, where = json.loads(state["config"]), "the checkpoint"
+    else:
+        config_file = (cfg.run if cfg.run.is_dir() else cfg.run.parent.parent) / "config.json"
+        if not config_file.is_file():
+            raise ckpt_io.CheckpointError(f"--recalibrate-bn needs the run's training configuration: neither the "
+                                          f"checkpoint nor {config_file} has it")
+        saved, where = json.loads(config_file.read_text())["config"], str(config_file)
+    kind = FusionTrainConfig if state["network"] == "fusion" else PairTrainConfig
+    train_cfg = config_from_dict(kind, saved, where)
+    train_cfg = dataclasses.replace(train_cfg, bn_recalibration_batches=cfg.recalibrate_bn, progress=False,
+                                    data=dataclasses.replace(train_cfg.data, synthetic_val=0, val_split=None))
+    train_ds, _, _ = build_datasets(train_cfg, progress=False)
+    objective = make_objective(model, str(state["network"]))
+    n = recalibrate_bn(objective, train_ds, train_cfg, torch.device("cpu"))
+    model.eval()
+    print(f"re-estimated the BatchNorm statistics over {n} training batches of {train_cfg.batch_size}")
+    return n
+
+
 def run(cfg: ExportWeightsConfig) -> int:
     import json
 
@@ -116,6 +152,8 @@ def run(cfg: ExportWeightsConfig) -> int:
         provenance["validation"] = {k: float(v) for k, v in dict(state["val"]).items()}
     if "config" in state:
         provenance["config"] = json.loads(state["config"])
+    if cfg.recalibrate_bn:
+        provenance["bn_recalibration_batches"] = _recalibrate(model, state, cfg)
     save_weights(model, cfg.out, provenance=provenance, dtype=torch.float16 if cfg.fp16 else None)
     size = cfg.out.stat().st_size
     print(f"wrote {cfg.out} ({state['network']}net, step {provenance['step']}, {size / 1e6:.1f} MB) from {path}")

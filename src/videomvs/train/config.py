@@ -171,6 +171,11 @@ class TrainConfigBase:
     cost_volume_matching_loss: cross-entropy of the plane scores against the ground-truth plane). A training aid
     when MnasNet starts from random weights, where the depth losses alone leave the cost volume unused for a long
     time; 0 = the paper's loss."""
+    bn_recalibration_batches: int = 0
+    """Re-estimate every BatchNorm's running statistics over N fixed training batches (no gradient) before each
+    validation, at the end of each stage and at the start of each stage that freezes modules (they run in eval
+    mode). MnasNet's momentum of 0.0003 suits ImageNet weights; from random weights its statistics lag far behind
+    (videomvs.train.batchnorm). 0 = never (the official behaviour)."""
     grad_clip: Optional[float] = None
     """Clip the gradient norm to this value (None: no clipping, as the paper)."""
     freeze_bn: bool = False
@@ -216,6 +221,8 @@ class TrainConfigBase:
             raise ConfigError(f"--batch-size must be >= 1, got {self.batch_size}")
         if not self.lr > 0:
             raise ConfigError(f"--lr must be positive, got {self.lr}")
+        if self.bn_recalibration_batches < 0:
+            raise ConfigError("--bn-recalibration-batches must be >= 0")
         if self.cost_loss_weight < 0:
             raise ConfigError(f"--cost-loss-weight must be >= 0, got {self.cost_loss_weight}")
         if self.warmup_steps < 0:

@@ -29,7 +29,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 import numpy as np
 import torch
@@ -58,6 +58,7 @@ from videomvs.train.data import (
 )
 from videomvs.train.objectives import make_objective
 from videomvs.train.stages import (
+    MODULE_GROUPS,
     Stage,
     apply_stage,
     locate_step,
@@ -431,6 +432,34 @@ def initialise_weights(model: PairNet, cfg: AnyTrainConfig) -> list[str]:
 # validation
 
 
+RECALIBRATION_EPOCH = 1_000_003
+"""Epoch number of the sample keys that BatchNorm re-estimation draws (apart from the training stream)."""
+
+
+def recalibration_batches(dataset: TrainingDataset, cfg: AnyTrainConfig, device: torch.device
+                          ) -> Iterator[dict[str, torch.Tensor]]:
+    """``cfg.bn_recalibration_batches`` fixed training batches (augmented as in training; the same on every call,
+    every process and after a resume; they do not advance the training stream)."""
+    from torch.utils.data import default_collate
+
+    rng = np.random.default_rng([cfg.seed, RECALIBRATION_EPOCH])
+    for _ in range(cfg.bn_recalibration_batches):
+        keys = rng.integers(0, len(dataset), size=cfg.batch_size)
+        yield _to_device(default_collate([dataset[(RECALIBRATION_EPOCH, int(i))] for i in keys]), device)
+
+
+def recalibrate_bn(objective: torch.nn.Module, dataset: TrainingDataset, cfg: AnyTrainConfig,
+                   device: torch.device) -> int:
+    """Re-estimate every BatchNorm's statistics (:func:`videomvs.train.batchnorm.recalibrate_batchnorm`) over
+    :func:`recalibration_batches`; returns the number of batches."""
+    from videomvs.train.batchnorm import recalibrate_batchnorm
+
+    def forward(batch: dict[str, torch.Tensor]) -> None:
+        objective(batch["images"], batch["depths"], batch["world_T_cam"], batch["K"], None)
+
+    return recalibrate_batchnorm(objective.model, forward, recalibration_batches(dataset, cfg, device))
+
+
 @torch.no_grad()
 def validate(objective: torch.nn.Module, dataset: TrainingDataset, cfg: AnyTrainConfig, device: torch.device,
              progress: bool) -> dict[str, float]:
@@ -659,6 +688,9 @@ def _train(cfg: AnyTrainConfig, resuming: bool, run: Path, dist_info: DistInfo) 
                      f"steps {done_in_stage}/{stage.steps}" + (f", warp {stage.warp}" if cfg.network == "fusion"
                                                               else ""), dist_info)
                 set_train_mode(model, stage, freeze_bn=cfg.freeze_bn)
+                if cfg.bn_recalibration_batches and done_in_stage == 0 and set(stage.trainable) != set(MODULE_GROUPS):
+                    n = recalibrate_bn(objective, train_ds, cfg, device)  # frozen modules run in eval mode
+                    _log(f"  stage {stage.name}: BatchNorm statistics re-estimated over {n} batches", dist_info)
                 t_last = time.perf_counter()
                 for s in range(done_in_stage, stage.steps):
                     lr_now = stage_lr(stage, s, cfg.lr_schedule, cfg.warmup_steps, cfg.lr_min_factor)
@@ -711,7 +743,11 @@ def _train(cfg: AnyTrainConfig, resuming: bool, run: Path, dist_info: DistInfo) 
                             batch["images"][0, -1], batch["depths"][0, -1], info["depth"][0]), global_step)
 
                     end_of_stage = stage_done == stage.steps
-                    if val_ds is not None and ((cfg.val_every and global_step % cfg.val_every == 0) or end_of_stage):
+                    validating = val_ds is not None and (
+                        (cfg.val_every and global_step % cfg.val_every == 0) or end_of_stage)
+                    if cfg.bn_recalibration_batches and (validating or end_of_stage):
+                        recalibrate_bn(objective, train_ds, cfg, device)  # on every process: same batches
+                    if validating:
                         if dist_info.is_main:
                             model.eval()
                             metrics = validate(objective, val_ds, cfg, device, progress)
