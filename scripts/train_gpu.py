@@ -10,7 +10,8 @@ pair network trains for ``--pair-fraction`` of the budget, then the fusion netwo
 extractor, FPN, encoder and decoder) and runs the supplementary's four stages in miniature: cell_decoder 10 %,
 fpn_encoder 10 %, everything 60 % (warping with ground-truth depth), cell_finetune 20 % (warping with its own
 predictions, ``--finetune-lr``). Each phase uses Adam with a short linear warm-up and a cosine decay over its share
-of the time, bf16 autocast on CUDA, the training objectives of ``videomvs train`` and the same augmentations.
+of the time, BatchNorm statistics re-estimated after the pair phase, before the stages with frozen modules and at
+the end, bf16 autocast on CUDA, the training objectives of ``videomvs train`` and the same augmentations.
 
 Writes to ``--out``: ``pairnet.safetensors`` and ``fusionnet.safetensors`` (fp16, with provenance: device, steps,
 minutes, scenes, configuration, input size), ``metrics.jsonl`` (the format of ``videomvs train``, so
@@ -89,6 +90,9 @@ class GpuTrainConfig:
     """Linear warm-up as a share of each phase's or stage's time."""
     lr_min_factor: float = 0.05
     """Final learning rate as a fraction of the peak (cosine decay)."""
+    bn_recalibration_batches: int = 20
+    """Re-estimate the BatchNorm statistics over N batches after the pair phase, before each fusion stage that
+    freezes modules and at the end (videomvs.train.batchnorm; MnasNet's momentum is far too slow from scratch)."""
     amp: Literal["auto", "off", "bf16", "fp16"] = "auto"
     """Autocast dtype for the convolutions: auto = bf16 on CUDA, off elsewhere."""
     seed: int = 0
@@ -176,6 +180,20 @@ def run_phase(objective, model, stage, batches, batch_size: int, seconds: float,
             "last_logged_loss": losses[-1] if losses else None}
 
 
+RECALIBRATION_BATCH = 10_000_000
+"""Batch numbers from here on are used for BatchNorm re-estimation (apart from the training stream)."""
+
+
+def recalibrate(objective, batches, cfg: GpuTrainConfig, batch_size: int) -> int:
+    """Re-estimate the BatchNorm statistics of ``objective.model`` over ``cfg.bn_recalibration_batches`` batches."""
+    from videomvs.train.batchnorm import recalibrate_batchnorm
+
+    return recalibrate_batchnorm(
+        objective.model,
+        lambda b: objective(b["images"], b["depths"], b["world_T_cam"], b["K"], None),  # autocasts itself
+        (batches.batch(RECALIBRATION_BATCH + j, batch_size) for j in range(cfg.bn_recalibration_batches)))
+
+
 def main(cfg: GpuTrainConfig) -> int:
     from videomvs.models import build_network
     from videomvs.models.presets import TRAIN_SIZES, arch_from_preset, inference_size
@@ -237,6 +255,7 @@ def main(cfg: GpuTrainConfig) -> int:
     phases = [run_phase(pair_objective, pair, Stage("all", 1, cfg.lr, MODULE_GROUPS), pairs, cfg.pair_batch,
                         budget * cfg.pair_fraction, cfg.max_pair_steps, cfg, log, 0, True, cfg.lr, device)]
     pair_steps = phases[0]["steps"]
+    recalibrate(pair_objective, pairs, cfg, cfg.pair_batch)
 
     torch.manual_seed(cfg.seed + 1)
     fusion = build_network("fusion", **arch.to_dict()).to(device)
@@ -256,11 +275,14 @@ def main(cfg: GpuTrainConfig) -> int:
         stage = Stage(name, 1, peak, trainable, warp=warp)
         objective = make_objective(fusion, "fusion", warp=warp, amp_dtype=amp_dtype,
                                    cost_loss_weight=cfg.cost_loss_weight)
+        if set(trainable) != set(MODULE_GROUPS):  # frozen modules run in eval mode: give them current statistics
+            recalibrate(objective, subsequences, cfg, cfg.fusion_batch)
         max_steps = None if cfg.max_fusion_steps is None else max(1, round(cfg.max_fusion_steps * share))
         result = run_phase(objective, fusion, stage, subsequences, cfg.fusion_batch, fusion_budget * share, max_steps,
                            cfg, log, step, False, peak, device)
         phases.append(result)
         step += result["steps"]
+    recalibrate(objective, subsequences, cfg, cfg.fusion_batch)
     metrics_file.close()
 
     train_seconds = sum(p["seconds"] for p in phases)

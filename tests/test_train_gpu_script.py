@@ -70,7 +70,7 @@ def _script(out: Path, *extra: str) -> subprocess.CompletedProcess:
     cmd = [sys.executable, str(REPO / "scripts" / "train_gpu.py"), "--out", str(out), "--device", "cpu",
            "--preset", "small", "--n-planes", "8", "--hyper-channels", "4", "--size", "64x64", "--scenes", "1",
            "--frames", "40", "--texture-size", "64", "--pair-batch", "2", "--fusion-batch", "1",
-           "--subsequence-length", "3", "--log-every", "1", "--no-progress", *extra]
+           "--subsequence-length", "3", "--log-every", "1", "--bn-recalibration-batches", "1", "--no-progress", *extra]
     return subprocess.run(cmd, capture_output=True, text=True, env={"OMP_NUM_THREADS": "1", "PATH": ""})
 
 
