@@ -110,11 +110,13 @@ class GpuTrainConfig:
 
 
 def cosine_lr(peak: float, fraction: float, warmup: float, min_factor: float) -> float:
-    """Learning rate at ``fraction`` ∈ [0, 1] of a phase: linear warm-up over ``warmup``, then a half cosine."""
+    """Learning rate at ``fraction`` ∈ [0, 1] of a phase: linear warm-up over ``warmup``, then a half cosine
+    (:func:`videomvs.train.stages.cosine_factor`)."""
+    from videomvs.train.stages import cosine_factor
+
     if fraction < warmup:
         return peak * max(fraction / warmup, 0.01)
-    t = min(max((fraction - warmup) / max(1.0 - warmup, 1e-9), 0.0), 1.0)
-    return peak * (min_factor + (1.0 - min_factor) * 0.5 * (1.0 + math.cos(math.pi * t)))
+    return peak * cosine_factor((fraction - warmup) / max(1.0 - warmup, 1e-9), min_factor)
 
 
 def _sync(device: torch.device) -> None:
@@ -201,7 +203,9 @@ def main(cfg: GpuTrainConfig) -> int:
     from videomvs.train.config import parse_size
     from videomvs.train.device_data import DeviceSyntheticBatches
     from videomvs.train.objectives import make_objective
-    from videomvs.train.stages import MODULE_GROUPS, Stage
+    from videomvs.train.checkpoint import initialise_from_state
+    from videomvs.train.config import FusionTrainConfig
+    from videomvs.train.stages import MODULE_GROUPS, Stage, fusion_stages
     from videomvs.weights import save_weights
 
     t_all = time.perf_counter()
@@ -259,27 +263,20 @@ def main(cfg: GpuTrainConfig) -> int:
 
     torch.manual_seed(cfg.seed + 1)
     fusion = build_network("fusion", **arch.to_dict()).to(device)
-    pair_state = {k: v.detach() for k, v in pair.state_dict().items()}
-    prefixes = ("feature_extractor.", "feature_pyramid.", "encoder.", "decoder.")
-    missing = fusion.load_state_dict({k: v for k, v in pair_state.items() if k.startswith(prefixes)}, strict=False)
-    if missing.unexpected_keys:
-        raise RuntimeError(f"pair keys the fusion network lacks: {missing.unexpected_keys[:5]}")
+    initialise_from_state(fusion, pair.state_dict(), "pair", "the pair network trained above", include_decoder=True)
     fusion_budget = budget * (1.0 - cfg.pair_fraction)
     step = pair_steps
+    stages = {st.name: st for st in fusion_stages(FusionTrainConfig(out=cfg.out, lr=cfg.lr,
+                                                                       finetune_lr=cfg.finetune_lr))}
     for name, share in FUSION_SHARES:
-        warp = "pred" if name == "cell_finetune" else "gt"
-        trainable = {"cell_decoder": ("cell", "decoder"),
-                     "fpn_encoder": ("feature_pyramid", "encoder", "cell", "decoder"),
-                     "everything": MODULE_GROUPS, "cell_finetune": ("cell",)}[name]
-        peak = cfg.finetune_lr if name == "cell_finetune" else cfg.lr
-        stage = Stage(name, 1, peak, trainable, warp=warp)
-        objective = make_objective(fusion, "fusion", warp=warp, amp_dtype=amp_dtype,
+        stage = stages[name]  # trainable groups, warp and peak lr of videomvs train fusion
+        objective = make_objective(fusion, "fusion", warp=stage.warp, amp_dtype=amp_dtype,
                                    cost_loss_weight=cfg.cost_loss_weight)
-        if set(trainable) != set(MODULE_GROUPS):  # frozen modules run in eval mode: give them current statistics
+        if set(stage.trainable) != set(MODULE_GROUPS):  # frozen modules run in eval mode: give them current statistics
             recalibrate(objective, subsequences, cfg, cfg.fusion_batch)
         max_steps = None if cfg.max_fusion_steps is None else max(1, round(cfg.max_fusion_steps * share))
         result = run_phase(objective, fusion, stage, subsequences, cfg.fusion_batch, fusion_budget * share, max_steps,
-                           cfg, log, step, False, peak, device)
+                           cfg, log, step, False, stage.lr, device)
         phases.append(result)
         step += result["steps"]
     recalibrate(objective, subsequences, cfg, cfg.fusion_batch)

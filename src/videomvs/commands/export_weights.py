@@ -92,17 +92,18 @@ def _recalibrate(model, state: dict, cfg: ExportWeightsConfig) -> int:
 
     from videomvs.train import checkpoint as ckpt_io
     from videomvs.train.config import FusionTrainConfig, PairTrainConfig, config_from_dict
-    from videomvs.train.loop import build_datasets, recalibrate_bn
+    from videomvs.train.loop import _saved_config, build_datasets, recalibrate_bn
     from videomvs.train.objectives import make_objective
 
     if "config" in state:
         saved, where = json.loads(state["config"]), "the checkpoint"
     else:
-        config_file = (cfg.run if cfg.run.is_dir() else cfg.run.parent.parent) / "config.json"
-        if not config_file.is_file():
+        run = cfg.run if cfg.run.is_dir() else cfg.run.parent.parent
+        run_config = _saved_config(run)
+        if run_config is None:
             raise ckpt_io.CheckpointError(f"--recalibrate-bn needs the run's training configuration: neither the "
-                                          f"checkpoint nor {config_file} has it")
-        saved, where = json.loads(config_file.read_text())["config"], str(config_file)
+                                          f"checkpoint nor {run / 'config.json'} has it")
+        saved, where = run_config["config"], str(run / "config.json")
     kind = FusionTrainConfig if state["network"] == "fusion" else PairTrainConfig
     train_cfg = config_from_dict(kind, saved, where)
     train_cfg = dataclasses.replace(train_cfg, bn_recalibration_batches=cfg.recalibrate_bn, progress=False,

@@ -232,31 +232,41 @@ def resolve_init_path(path: str | os.PathLike) -> Path:
 
 
 def load_initial_weights(model: torch.nn.Module, path: str | os.PathLike, *, include_decoder: bool = False) -> str:
-    """Initialise a network from a pair or fusion network (run folder, checkpoint or weights file).
+    """Initialise a network from a pair or fusion network (run folder, checkpoint or weights file);
+    :func:`initialise_from_state` says what is taken. Returns a one-line description of what was loaded.
+
+    Raises:
+        WeightsError: keys or shapes that do not fit (e.g. a fusion network into a pair network).
+    """
+    source = resolve_init_path(path)
+    state, network = _read_state(source)
+    return initialise_from_state(model, state, network, str(source), include_decoder=include_decoder)
+
+
+def initialise_from_state(model: torch.nn.Module, state: Mapping[str, torch.Tensor], network: str | None,
+                          source: str, *, include_decoder: bool = False) -> str:
+    """Copy the weights of a ``network`` (``pair``/``fusion``/None = unknown) state dict into ``model``.
 
     A fusion network from a pair network takes the feature extractor, FPN and encoder (and the decoder with
     ``include_decoder``); from a fusion network, everything. A pair network takes everything from a pair network.
-    Returns a one-line description of what was loaded.
+    ``source`` names the weights in messages. Returns a one-line description of what was loaded.
 
     Raises:
         WeightsError: keys or shapes that do not fit (e.g. a fusion network into a pair network).
     """
     from videomvs.models.networks import FusionNet
 
-    source = resolve_init_path(path)
-    state, network = _read_state(source)
     own = list(model.state_dict())
     if not isinstance(model, FusionNet):
         if network not in ("pair", None):
             raise WeightsError(f"{source} holds a {network} network; a pair network can only start from a pair network")
-        _copy_keys(model, state, own, str(source))
+        _copy_keys(model, state, own, source)
         return f"everything from {source} ({network or 'unknown'} network, {len(own)} tensors)"
     if network == "fusion":
-        keys = own
+        keys, what = own, "everything"
     else:
         prefixes = ("feature_extractor.", "feature_pyramid.", "encoder.") + (("decoder.",) if include_decoder else ())
         keys = [k for k in own if k.startswith(prefixes)]
-    _copy_keys(model, state, keys, str(source))
-    what = "everything" if network == "fusion" else ", ".join(p.rstrip(".") for p in (
-        ("feature_extractor.", "feature_pyramid.", "encoder.") + (("decoder.",) if include_decoder else ())))
+        what = ", ".join(p.rstrip(".") for p in prefixes)
+    _copy_keys(model, state, keys, source)
     return f"{what} from {source} ({network or 'unknown'} network, {len(keys)} tensors)"

@@ -653,6 +653,7 @@ def _train(cfg: AnyTrainConfig, resuming: bool, run: Path, dist_info: DistInfo) 
         _barrier(dist_info)
 
     stopped = False
+    calibrated_at: int | None = None  # global step at which the BatchNorm statistics were last re-estimated
     try:
         with _StopFlag() as stop_flag:
             for k in range(stage_index, len(stages)):
@@ -662,6 +663,7 @@ def _train(cfg: AnyTrainConfig, resuming: bool, run: Path, dist_info: DistInfo) 
                     best_path = ckpt_io.best_checkpoint_path(run, stage.init_from_best)
                     if best_path.is_file():
                         model.load_state_dict(ckpt_io.load_checkpoint(best_path)["model"])
+                        calibrated_at = None  # other weights: their statistics are re-estimated below
                         _log(f"  stage {stage.name}: starting from {best_path}", dist_info)
                     else:
                         _log(f"  stage {stage.name}: no {best_path.name} (stage {stage.init_from_best} was not "
@@ -688,8 +690,10 @@ def _train(cfg: AnyTrainConfig, resuming: bool, run: Path, dist_info: DistInfo) 
                      f"steps {done_in_stage}/{stage.steps}" + (f", warp {stage.warp}" if cfg.network == "fusion"
                                                               else ""), dist_info)
                 set_train_mode(model, stage, freeze_bn=cfg.freeze_bn)
-                if cfg.bn_recalibration_batches and done_in_stage == 0 and set(stage.trainable) != set(MODULE_GROUPS):
+                if (cfg.bn_recalibration_batches and done_in_stage == 0 and calibrated_at != global_step
+                        and set(stage.trainable) != set(MODULE_GROUPS)):
                     n = recalibrate_bn(objective, train_ds, cfg, device)  # frozen modules run in eval mode
+                    calibrated_at = global_step
                     _log(f"  stage {stage.name}: BatchNorm statistics re-estimated over {n} batches", dist_info)
                 t_last = time.perf_counter()
                 for s in range(done_in_stage, stage.steps):
@@ -747,6 +751,7 @@ def _train(cfg: AnyTrainConfig, resuming: bool, run: Path, dist_info: DistInfo) 
                         (cfg.val_every and global_step % cfg.val_every == 0) or end_of_stage)
                     if cfg.bn_recalibration_batches and (validating or end_of_stage):
                         recalibrate_bn(objective, train_ds, cfg, device)  # on every process: same batches
+                        calibrated_at = global_step
                     if validating:
                         if dist_info.is_main:
                             model.eval()

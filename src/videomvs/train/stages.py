@@ -154,12 +154,19 @@ def make_optimizer(params: list[nn.Parameter], stage: Stage, betas: tuple[float,
     return torch.optim.Adam(params, lr=stage.lr, betas=tuple(betas), weight_decay=weight_decay)
 
 
+def cosine_factor(t: float, min_factor: float) -> float:
+    """Half-cosine decay from 1 at ``t = 0`` to ``min_factor`` at ``t = 1`` (``t`` clamped to [0, 1])."""
+    t = min(max(t, 0.0), 1.0)
+    return min_factor + (1.0 - min_factor) * 0.5 * (1.0 + math.cos(math.pi * t))
+
+
 def stage_lr(stage: Stage, step_in_stage: int, schedule: str = "constant", warmup_steps: int = 0,
              min_factor: float = 0.05) -> float:
     """Learning rate of the optimiser step that follows ``step_in_stage`` finished steps of ``stage``.
 
     ``constant``: ``stage.lr``. ``cosine``: linear warm-up from ``stage.lr / warmup_steps`` over ``warmup_steps``,
-    then a half cosine from ``stage.lr`` down to ``min_factor * stage.lr`` at the stage's last step.
+    then a half cosine (:func:`cosine_factor`) from ``stage.lr`` down to ``min_factor * stage.lr`` at the stage's
+    last step.
     """
     if schedule == "constant":
         return stage.lr
@@ -170,5 +177,4 @@ def stage_lr(stage: Stage, step_in_stage: int, schedule: str = "constant", warmu
     if s < warm:
         return stage.lr * (s + 1) / warm
     span = max(stage.steps - 1 - warm, 1)
-    t = min(max((s - warm) / span, 0.0), 1.0)
-    return stage.lr * (min_factor + (1.0 - min_factor) * 0.5 * (1.0 + math.cos(math.pi * t)))
+    return stage.lr * cosine_factor((s - warm) / span, min_factor)
