@@ -25,7 +25,6 @@ and ``--max-fusion-steps`` bound the steps instead (used by the test suite on th
 from __future__ import annotations
 
 import json
-import math
 import sys
 import time
 from dataclasses import asdict, dataclass

@@ -92,14 +92,14 @@ def _recalibrate(model, state: dict, cfg: ExportWeightsConfig) -> int:
 
     from videomvs.train import checkpoint as ckpt_io
     from videomvs.train.config import FusionTrainConfig, PairTrainConfig, config_from_dict
-    from videomvs.train.loop import _saved_config, build_datasets, recalibrate_bn
+    from videomvs.train.loop import saved_run_config, build_datasets, recalibrate_bn
     from videomvs.train.objectives import make_objective
 
     if "config" in state:
         saved, where = json.loads(state["config"]), "the checkpoint"
     else:
         run = cfg.run if cfg.run.is_dir() else cfg.run.parent.parent
-        run_config = _saved_config(run)
+        run_config = saved_run_config(run)
         if run_config is None:
             raise ckpt_io.CheckpointError(f"--recalibrate-bn needs the run's training configuration: neither the "
                                           f"checkpoint nor {run / 'config.json'} has it")

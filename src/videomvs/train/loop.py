@@ -196,7 +196,12 @@ def resolve_amp(amp: str, device: torch.device) -> tuple[torch.dtype | None, boo
 # configuration in the run folder
 
 
-def _saved_config(run: Path) -> dict[str, Any] | None:
+def saved_run_config(run: Path) -> dict[str, Any] | None:
+    """The parsed ``RUN/config.json`` of a training run, or None when the run has none.
+
+    Raises:
+        ConfigError: the file is not valid JSON.
+    """
     path = run / "config.json"
     if not path.is_file():
         return None
@@ -214,7 +219,7 @@ def resolve_run_config(cfg: AnyTrainConfig) -> tuple[AnyTrainConfig, bool]:
     configuration is a :class:`ConfigError`.
     """
     run = Path(cfg.out)
-    saved = _saved_config(run)
+    saved = saved_run_config(run)
     if not cfg.resume:
         if saved is not None or ckpt_io.list_checkpoints(run):
             raise ConfigError(f"{run} already holds a training run; pass --resume to continue it, or another --out")
