@@ -6,6 +6,7 @@ camera = the one whose pixels are sampled. ``src_T_ref = inv(world_T_src) @ worl
 
 from __future__ import annotations
 
+from functools import lru_cache
 from typing import Literal, Sequence
 
 import torch
@@ -20,13 +21,16 @@ from videomvs.geometry.camera import (
 )
 
 
+@lru_cache(maxsize=16)
 def _homography_grid(height: int, width: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
-    """(3, H·W) homogeneous pixel grid, row-major (x fastest), as the official warp grid."""
-    xs = torch.linspace(0, width - 1, width, dtype=torch.float64)
-    ys = torch.linspace(0, height - 1, height, dtype=torch.float64)
-    v, u = torch.meshgrid(ys, xs, indexing="ij")
-    grid = torch.stack([u, v, torch.ones_like(u)], dim=-1).reshape(-1, 3).t()
-    return grid.to(dtype=dtype, device=device)
+    """(3, H·W) homogeneous pixel grid, row-major (x fastest), as the official warp grid (cached per size, dtype
+    and device; callers must not modify it)."""
+    with torch.inference_mode(False):  # a normal tensor, usable with autograd later
+        xs = torch.linspace(0, width - 1, width, dtype=torch.float64)
+        ys = torch.linspace(0, height - 1, height, dtype=torch.float64)
+        v, u = torch.meshgrid(ys, xs, indexing="ij")
+        grid = torch.stack([u, v, torch.ones_like(u)], dim=-1).reshape(-1, 3).t()
+        return grid.to(dtype=dtype, device=device)
 
 
 def plane_sweep_grid(
@@ -124,6 +128,9 @@ def plane_sweep_cost(
     return cost
 
 
+CostMethod = Literal["auto", "fused", "reference"]
+
+
 def cost_volume(
     ref_features_bchw: torch.Tensor,
     src_features: Sequence[torch.Tensor],
@@ -133,8 +140,16 @@ def cost_volume(
     depths_d: torch.Tensor,
     *,
     official_grid: bool = True,
+    method: CostMethod = "auto",
 ) -> torch.Tensor:
     """Cost volume averaged over several measurement frames (summed in the given order, divided by their count).
+
+    Two implementations compute the same values: ``"reference"`` warps the source features with ``grid_sample``
+    (:func:`plane_sweep_cost` per frame, the official algorithm, planes in chunks) and ``"fused"`` warps and takes
+    the dot product in one pass without materialising the warped features
+    (:func:`videomvs.geometry.fused_cost.fused_cost_volume`, CPU, forward and backward, sample positions in
+    float64). ``"auto"`` (default) takes the fused one for CPU tensors whose poses and intrinsics need no gradient,
+    else the reference.
 
     Args:
         ref_features_bchw: (B, C, H, W) reference features at the cost-volume resolution.
@@ -142,14 +157,27 @@ def cost_volume(
         world_T_ref: (B, 4, 4) reference pose; world_T_srcs: M poses (B, 4, 4).
         K_b33: (B, 3, 3) intrinsics at the feature resolution.
         depths_d: (D,) plane depths (see :func:`videomvs.geometry.depth_planes`).
+        method: ``auto`` / ``fused`` / ``reference``.
     Returns:
-        (B, D, H, W) fused cost volume.
+        (B, D, H, W) fused cost volume (the fused method returns channels-last strides).
     """
     if len(src_features) == 0 or len(src_features) != len(world_T_srcs):
         raise ValueError(
             f"need ≥ 1 measurement frame and one pose per frame, got {len(src_features)} features and "
             f"{len(world_T_srcs)} poses"
         )
+    if method not in ("auto", "fused", "reference"):
+        raise ValueError(f"method must be 'auto', 'fused' or 'reference', got {method!r}")
+    if method == "auto":
+        from videomvs.geometry.fused_cost import fused_available
+
+        constant = not any(t.requires_grad for t in (world_T_ref, K_b33, depths_d, *world_T_srcs))
+        method = "fused" if ref_features_bchw.device.type == "cpu" and constant and fused_available() else "reference"
+    if method == "fused":
+        from videomvs.geometry.fused_cost import fused_cost_volume
+
+        return fused_cost_volume(ref_features_bchw, src_features, world_T_ref, world_T_srcs, K_b33, depths_d,
+                                 official_grid=official_grid)
     batch, _, height, width = ref_features_bchw.shape
     fused = ref_features_bchw.new_zeros(batch, depths_d.shape[0], height, width)
     for features, pose in zip(src_features, world_T_srcs):
