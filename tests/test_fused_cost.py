@@ -169,3 +169,14 @@ def test_hololens_features_equal_reference():
                                 for a in args], method="reference")
     assert _rel(fused, exact) <= 1e-5
     assert _rel(fused, reference) <= 2 * _rel(reference, exact) + 1e-6
+
+
+def test_kernels_leave_torch_threads_alone():
+    """Numba's OpenMP layer would share torch's runtime and reset its thread count (seen: 1 → 2)."""
+    previous = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        fused_cost_volume(*_case(dtype=torch.float32))
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(previous)

@@ -21,6 +21,8 @@ from videomvs.data.preprocess import Preprocessor, image_to_tensor
 from videomvs.errors import SceneError
 from videomvs.keyframes import TRACKING_LOST_LINE, KeyframeBuffer, KeyframeEvent
 from videomvs.models import FusionNet, FusionState, NetworkOutput, PairNet
+from videomvs.models.inference import REDUCED, for_inference, geometry_dtype
+from videomvs.models.networks import StepHooks
 
 
 @dataclass
@@ -47,7 +49,7 @@ class Prediction:
 @dataclass
 class _Keyframe:
     image_b3hw: torch.Tensor
-    world_T_cam: torch.Tensor  # (1, 4, 4) in the network dtype, from the float32-rounded pose
+    world_T_cam: torch.Tensor  # (1, 4, 4) in the geometry dtype, from the float32-rounded pose
     half_features: torch.Tensor
 
 
@@ -72,6 +74,8 @@ class OnlineDepthPredictor:
         n_measurement: measurement frames per keyframe (default 2).
         crop: centre-crop to the network aspect ratio before resizing (official ``perform_crop``).
         device, dtype: where the networks run; images are preprocessed in float32 (as the official) and then cast.
+            ``torch.bfloat16`` runs a copy prepared by :func:`videomvs.models.inference.for_inference` (bfloat16
+            channels-last convolutions, geometry and recurrent state in float32); pass float32 weights.
         buffer_size, keyframe_pose_distance, optimal_t, optimal_R, lost_after: keyframe buffer settings.
         keep_outputs: keep each step's :class:`NetworkOutput` in the returned :class:`Prediction`.
         timer: optional :class:`StageTimes` to record per-stage wall times (synchronising CUDA).
@@ -100,12 +104,14 @@ class OnlineDepthPredictor:
             raise ValueError(f"network_size must be multiples of 32, got {network_size}")
         if n_measurement < 1:
             raise ValueError(f"n_measurement must be at least 1, got {n_measurement}")
-        self.model = model.eval()
+        self.model = for_inference(model, dtype)
         self.is_fusion = isinstance(model, FusionNet)
         self.device = torch.device(device)
         self.dtype = dtype
+        self.geometry_dtype = geometry_dtype(dtype)
+        self.memory_format = torch.channels_last if dtype in REDUCED else torch.contiguous_format
         self.preprocessor = Preprocessor(K_33, tuple(image_size), tuple(network_size), crop=crop)
-        self.K_b33 = torch.from_numpy(self.preprocessor.K_33).to(self.device, dtype)[None]
+        self.K_b33 = torch.from_numpy(self.preprocessor.K_33).to(self.device, self.geometry_dtype)[None]
         self.n_measurement = n_measurement
         self.buffer = KeyframeBuffer(buffer_size, keyframe_pose_distance, optimal_t, optimal_R, lost_after)
         self.keep_outputs = keep_outputs
@@ -138,9 +144,10 @@ class OnlineDepthPredictor:
 
     def _prepare(self, image_rgb: np.ndarray, world_T_cam: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
         image = image_to_tensor(self.preprocessor.image(image_rgb)).to(self.device, self.dtype)
+        image = image.contiguous(memory_format=self.memory_format)
         # the networks see the pose rounded to float32, as the official scripts
         pose = torch.from_numpy(np.asarray(world_T_cam, dtype=np.float64).astype(np.float32))
-        return image, pose.to(self.device, self.dtype)[None]
+        return image, pose.to(self.device, self.geometry_dtype)[None]
 
     def _keyframe(self, image_rgb: np.ndarray, world_T_cam: np.ndarray) -> tuple[_Keyframe, tuple]:
         image, pose = self._prepare(image_rgb, world_T_cam)
@@ -211,37 +218,28 @@ class OnlineDepthPredictor:
         return self._predict(entry, keyframe, features, entries, start)
 
     def _predict(self, entry, keyframe: _Keyframe, features, measurements, start: float) -> Prediction:
-        model = self.model
         if not measurements:
             raise ValueError("a prediction needs at least one measurement frame")
-        halves = [m.payload.half_features for m in measurements]
-        poses = [m.payload.world_T_cam for m in measurements]
-        cost = model.cost_volume(features[0], halves, keyframe.world_T_cam, poses, self.K_b33)
-        start = self._record("cost_volume", start)
-        skips, bottom = model.encode(features, cost)
-        start = self._record("encoder", start)
-        extras: dict[str, torch.Tensor] = {"cost_volume": cost, "bottleneck": bottom}
-        state = None
+        clock = [start]
+
+        def record(stage: str) -> None:
+            clock[0] = self._record(stage, clock[0])
+
+        out = self.model.step(
+            features, [m.payload.half_features for m in measurements], keyframe.world_T_cam,
+            [m.payload.world_T_cam for m in measurements], self.K_b33, keyframe.image_b3hw,
+            self.state if self.is_fusion else None, hooks=StepHooks(record=record),
+        )
         if self.is_fusion:
-            image_hw = (keyframe.image_b3hw.shape[-2], keyframe.image_b3hw.shape[-1])
-            hidden, cell, fuse_extras = model.fuse(bottom, self.state, keyframe.world_T_cam, self.K_b33, image_hw)
-            extras.update(fuse_extras)
-            start = self._record("state_warp_cell", start)
-            depth = model.decode(keyframe.image_b3hw, skips, hidden)
-            state = FusionState(hidden, cell, depth.depth_full, keyframe.world_T_cam)
-            self.state = state
-        else:
-            depth = model.decode(keyframe.image_b3hw, skips, bottom)
-        self._record("decoder", start)
-        output = NetworkOutput(depth=depth, state=state, extras=extras) if self.keep_outputs else None
+            self.state = out.state
         return Prediction(
             index=entry.index,
             name=entry.name,
-            depth_hw=depth.depth_full[0, 0].float().cpu().numpy(),
+            depth_hw=out.depth.depth_full[0, 0].float().cpu().numpy(),
             world_T_cam=np.asarray(entry.world_T_cam, dtype=np.float64),
             measurement_indices=[m.index for m in measurements],
             measurement_names=[m.name for m in measurements],
-            output=output,
+            output=out if self.keep_outputs else None,
         )
 
 

@@ -448,8 +448,10 @@ def predict_plan(model, plan: ScenePlan, options: SuiteOptions) -> ScenePredicti
 
     from videomvs.online import OnlineDepthPredictor, predict_scene
 
+    from videomvs.models.inference import torch_dtype
+
     scene = plan.scene
-    dtype = torch.float64 if options.dtype == "float64" else torch.float32
+    dtype = torch_dtype(options.dtype)
     predictor = OnlineDepthPredictor(
         model, scene.K, scene.image_size, network_size=options.network_size, n_measurement=plan.setting.n_measurement,
         crop=options.crop, device=options.device, dtype=dtype,
@@ -759,9 +761,10 @@ def run_suite(
                 if model is None:
                     import torch
 
+                    from videomvs.models.inference import load_dtype, torch_dtype
                     from videomvs.weights import load_weights
 
-                    dtype = torch.float64 if options.dtype == "float64" else torch.float32
+                    dtype = load_dtype(torch_dtype(options.dtype))
                     model = load_weights(weights_path, network=network, device=options.device, dtype=dtype)
                 bar.set_postfix_str(f"{setting.label} {ref.label}")
                 preds = predict_plan(model, plan, options)

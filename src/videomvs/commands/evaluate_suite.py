@@ -48,8 +48,9 @@ class EvaluateSuiteConfig:
     """Centre-crop images to the network aspect ratio before resizing."""
     device: Literal["cpu", "cuda"] = "cpu"
     """Where the networks run."""
-    dtype: Literal["float32", "float64"] = "float32"
-    """Network and geometry precision."""
+    dtype: Literal["float32", "float64", "bfloat16"] = "float32"
+    """Network precision: float32 / float64 (networks and geometry), or bfloat16 (convolutions in bfloat16
+    channels-last, geometry and recurrent state in float32; see ``videomvs predict --help``)."""
     min_depth: float = 0.5
     """Ignore ground truth nearer than this (metres), 0.5 as the official evaluation."""
     max_depth: Annotated[float | None, tyro.conf.arg(metavar="X")] = None

@@ -39,8 +39,10 @@ class PredictConfig:
     """Official keyframe index file: predict exactly its lines (bulk mode) instead of the online buffer."""
     device: Literal["cpu", "cuda"] = "cpu"
     """Where the networks run."""
-    dtype: Literal["float32", "float64"] = "float32"
-    """Network and geometry precision (images are preprocessed in float32, as the official)."""
+    dtype: Literal["float32", "float64", "bfloat16"] = "float32"
+    """Network precision (images are preprocessed in float32, as the official). ``float32`` and ``float64`` run
+    networks and geometry in that precision; ``bfloat16`` runs the convolutions in bfloat16 channels-last (several
+    times faster on CPUs with AMX/AVX512-BF16) and the geometry and recurrent state in float32."""
     size: str | None = None
     """Network input WIDTHxHEIGHT (multiples of 32). Default: the input size stored in the weights' provenance
     (``input_size``, e.g. the small bundled models' 160x128), else 320x256 (the paper's)."""
@@ -112,6 +114,7 @@ def run(cfg: PredictConfig) -> int:
     import torch
 
     from videomvs.data.scene import load_scene
+    from videomvs.models.inference import load_dtype, torch_dtype
     from videomvs.online import OnlineDepthPredictor, parse_index_lines
     from videomvs.weights import load_weights
 
@@ -138,8 +141,8 @@ def run(cfg: PredictConfig) -> int:
         torch.set_num_threads(cfg.threads)
 
     # 2. model
-    dtype = torch.float64 if cfg.dtype == "float64" else torch.float32
-    model = load_weights(weights_path, device=cfg.device, dtype=dtype)
+    dtype = torch_dtype(cfg.dtype)
+    model = load_weights(weights_path, device=cfg.device, dtype=load_dtype(dtype))
     print(f"weights: {describe_weights(weights_path, meta)}")
     predictor = OnlineDepthPredictor(
         model, scene.K, scene.image_size, network_size=size, n_measurement=cfg.measurement_frames, crop=cfg.crop,

@@ -16,11 +16,19 @@ from __future__ import annotations
 
 import math
 
+import os
+
 import numba
 import numpy as np
 
+if "NUMBA_THREADING_LAYER" not in os.environ:
+    # Numba's own thread pool: its OpenMP layer would share torch's OpenMP runtime and reset torch's thread count
+    # (breaking --threads and bit-exact resumes); the work-queue layer touches nothing of torch's.
+    numba.config.THREADING_LAYER = "workqueue"
+
 N_CHUNKS = 4
 """Private scatter buffers of the backward pass (deterministic for any number of threads)."""
+
 
 
 @numba.njit(inline="always")
@@ -133,8 +141,3 @@ def cost_backward(grad, ref, srcs, A, b, inv_depths, scale_xy, grad_ref, grad_sr
 def set_threads(n: int) -> None:
     """Use ``n`` threads in the kernels (capped at numba's pool size)."""
     numba.set_num_threads(max(1, min(int(n), numba.config.NUMBA_NUM_THREADS)))
-
-
-def empty_chunks(shape: tuple[int, ...], dtype) -> np.ndarray:
-    """Zeroed scatter buffers (N_CHUNKS, *shape)."""
-    return np.zeros((N_CHUNKS, *shape), dtype=dtype)

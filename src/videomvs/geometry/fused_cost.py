@@ -70,11 +70,13 @@ class _FusedCost(torch.autograd.Function):
         kernels = _kernels()
         kernels.set_threads(torch.get_num_threads())
         batch, height, width, _ = ref_bhwc.shape
-        out = np.empty((batch, height, width, depths.shape[0]), dtype=ref_bhwc.numpy().dtype)
-        kernels.cost_forward(ref_bhwc.numpy(), srcs_mbhwc.numpy(), A, b, depths, scale, out)
+        # outputs come from torch's allocator (64-byte aligned, as every other tensor): oneDNN's kernels downstream
+        # may take alignment-dependent code paths, and bit-exact resumes need the same path in every process
+        out = ref_bhwc.new_empty((batch, height, width, depths.shape[0]))
+        kernels.cost_forward(ref_bhwc.numpy(), srcs_mbhwc.numpy(), A, b, depths, scale, out.numpy())
         ctx.save_for_backward(ref_bhwc, srcs_mbhwc)
         ctx.params = (A, b, depths, scale)  # depths: 1 / plane depth
-        return torch.from_numpy(out)
+        return out
 
     @staticmethod
     def backward(ctx, grad_bhwd):  # type: ignore[override]
@@ -84,11 +86,10 @@ class _FusedCost(torch.autograd.Function):
         A, b, depths, scale = ctx.params
         ref, srcs = ref_bhwc.numpy(), srcs_mbhwc.numpy()
         grad = grad_bhwd.to(ref_bhwc.dtype).contiguous().numpy()
-        grad_ref = np.empty_like(ref)
-        chunks = kernels.empty_chunks(srcs.shape, srcs.dtype)
-        kernels.cost_backward(grad, ref, srcs, A, b, depths, scale, grad_ref, chunks)
-        grad_srcs = torch.from_numpy(chunks).sum(0)
-        return torch.from_numpy(grad_ref), grad_srcs, None, None, None, None
+        grad_ref = torch.empty_like(ref_bhwc)
+        chunks = srcs_mbhwc.new_zeros((kernels.N_CHUNKS, *srcs.shape))
+        kernels.cost_backward(grad, ref, srcs, A, b, depths, scale, grad_ref.numpy(), chunks.numpy())
+        return grad_ref, chunks.sum(0), None, None, None, None
 
 
 def fused_cost_volume(

@@ -83,6 +83,17 @@ def _check_inputs(x: torch.Tensor, hidden: torch.Tensor, cell: torch.Tensor, cha
         raise ValueError(f"x {tuple(x.shape)} and hidden {tuple(hidden.shape)} differ in batch or size")
 
 
+def _gate_conv(conv: nn.Conv2d, x: torch.Tensor, hidden: torch.Tensor) -> torch.Tensor:
+    """``conv([x, hidden])`` run in the convolution's weight dtype (bfloat16 in a bfloat16 network) and returned in
+    the state's dtype, so that the gates, layer norms and states stay in the state's precision."""
+    weight = conv.weight
+    channels_last = weight.is_contiguous(memory_format=torch.channels_last) and not weight.is_contiguous()
+    inputs = torch.cat([x.to(hidden.dtype), hidden], dim=1).to(weight.dtype)
+    if channels_last:  # the weight's layout, else oneDNN reorders the (large) weight on every call
+        inputs = inputs.contiguous(memory_format=torch.channels_last)
+    return conv(inputs).to(hidden.dtype)
+
+
 class LayerNormConvLSTMCell(nn.Module):
     """ConvLSTM cell; ``variant`` selects the activation/normalisation configuration (module docstring).
 
@@ -132,7 +143,7 @@ class LayerNormConvLSTMCell(nn.Module):
         Returns: (hidden, cell) of the next step, each (B, C, h, w)."""
         _check_inputs(x, hidden, cell, self.hidden_channels)
         spec = self._spec
-        gates = self.conv(torch.cat([x, hidden], dim=1))
+        gates = _gate_conv(self.conv, x, hidden)
         cc_i, cc_f, cc_o, cc_g = torch.split(gates, self.hidden_channels, dim=1)
         size = list(cc_g.shape[-2:])
         if spec.norm_sigmoid_gates:
@@ -185,12 +196,12 @@ class ConvGRUCell(nn.Module):
         """Args: x (B, C_in, h, w); hidden (already warped) (B, C, h, w); cell (B, C, h, w), ignored.
         Returns: (hidden, zeros) of the next step, each (B, C, h, w)."""
         _check_inputs(x, hidden, cell, self.hidden_channels)
-        gates = self.conv_gates(torch.cat([x, hidden], dim=1))
+        gates = _gate_conv(self.conv_gates, x, hidden)
         cc_u, cc_r = torch.split(gates, self.hidden_channels, dim=1)
         u = torch.sigmoid(cc_u)
         r = torch.sigmoid(cc_r)
         size = list(hidden.shape[-2:])
-        o = F.elu(F.layer_norm(self.conv_candidate(torch.cat([x, hidden * r], dim=1)), size))
+        o = F.elu(F.layer_norm(_gate_conv(self.conv_candidate, x, hidden * r), size))
         h_next = F.layer_norm(u * hidden + (1.0 - u) * o, size)
         return h_next, torch.zeros_like(h_next)
 

@@ -14,8 +14,9 @@ them all.
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import asdict, dataclass, field
-from typing import Literal, Sequence
+from typing import Callable, ContextManager, Literal, Sequence
 
 import torch
 from torch import nn
@@ -107,6 +108,26 @@ class NetworkOutput:
     ``hidden_warped`` (fusion)."""
 
 
+@dataclass
+class StepHooks:
+    """How :meth:`PairNet.step` runs its stages: precision contexts and a stage timer (all optional).
+
+    The defaults run everything as given. Training under mixed precision passes autocast for ``convs`` and
+    autocast-off for ``geometry``; the online predictor passes ``record`` to time the stages.
+    """
+
+    convs: Callable[[], ContextManager] = contextlib.nullcontext
+    """Context of the convolutional stages (encoder, decoder)."""
+    geometry: Callable[[], ContextManager] = contextlib.nullcontext
+    """Context of the cost volume, the hidden-state warp and the recurrent cell."""
+    record: Callable[[str], None] | None = None
+    """Called with the stage name (``cost_volume``, ``encoder``, ``state_warp_cell``, ``decoder``) after each."""
+
+    def done(self, stage: str) -> None:
+        if self.record is not None:
+            self.record(stage)
+
+
 def _as_list(x: Sequence[torch.Tensor] | torch.Tensor) -> list[torch.Tensor]:
     if isinstance(x, torch.Tensor):
         if x.dim() < 2:
@@ -158,7 +179,7 @@ class PairNet(nn.Module):
         K_half = K_full_b33.clone()
         K_half[:, 0:2, :] = K_half[:, 0:2, :] / 2.0
         return geometry.cost_volume(
-            ref_half, list(src_halves), world_T_ref, list(world_T_srcs), K_half, self.depth_planes(ref_half),
+            ref_half, list(src_halves), world_T_ref, list(world_T_srcs), K_half, self.depth_planes(K_half),
             official_grid=self.arch.official_grid,
         )
 
@@ -170,17 +191,66 @@ class PairNet(nn.Module):
         """Depth at all scales from the skips and the bottleneck (or hidden state)."""
         return self.decoder(image_b3hw, skips, bottom)
 
-    # ---- full pass ----------------------------------------------------------------------------------------
-    def _encode_views(
-        self, ref_image_b3hw, src_images, world_T_ref, world_T_srcs, K_b33
-    ) -> tuple[list[torch.Tensor], torch.Tensor, torch.Tensor]:
-        """Features of every view → cost volume → encoder: (skips, bottleneck, cost volume)."""
-        ref_features = self.features(ref_image_b3hw)
-        src_halves = [self.features(img)[0] for img in _as_list(src_images)]
-        cost = self.cost_volume(ref_features[0], src_halves, world_T_ref, _as_list(world_T_srcs), K_b33)
-        skips, bottom = self.encode(ref_features, cost)
-        return skips, bottom, cost
+    # ---- one online step ---------------------------------------------------------------------------------
+    def step(
+        self,
+        features: Features,
+        src_halves: Sequence[torch.Tensor],
+        world_T_ref: torch.Tensor,
+        world_T_srcs: Sequence[torch.Tensor],
+        K_b33: torch.Tensor,
+        image_b3hw: torch.Tensor,
+        state: FusionState | None = None,
+        *,
+        depth_hypothesis: torch.Tensor | None = None,
+        flip: bool = False,
+        hooks: StepHooks | None = None,
+    ) -> NetworkOutput:
+        """One prediction from already computed features: cost volume → encoder → (cell) → decoder (→ state).
 
+        The one implementation of a step, used by :meth:`forward`, the online predictor and the training
+        objectives. Precision: the cost volume and the features keep the features' dtype; the geometry (poses, K,
+        hidden-state warp, recurrent state, previous depth) runs in the dtype of ``K_b33`` — float32 for a bfloat16
+        network.
+
+        Args:
+            features: the reference image's FPN features (1/2 … 1/16).
+            src_halves: M half-resolution features of the measurement frames, in cost-volume order.
+            world_T_ref: (B, 4, 4) reference pose; world_T_srcs: M poses (B, 4, 4).
+            K_b33: (B, 3, 3) intrinsics at the image resolution.
+            image_b3hw: (B, 3, H, W) normalised reference image (the decoder's refinement input).
+            state: previous :class:`FusionState` (fusion network; ignored by the pair network).
+            depth_hypothesis: fusion only, see :meth:`FusionNet.fuse`.
+            flip: mirror the features, cost volume and image horizontally before the encoder (pair training
+                augmentation; the prediction is then mirrored).
+            hooks: precision contexts and stage timer.
+        Returns:
+            :class:`NetworkOutput`; ``extras`` holds ``cost_volume`` (unflipped) and ``bottleneck``.
+        """
+        hooks = hooks or StepHooks()
+        with hooks.geometry():
+            cost = self.cost_volume(features[0], src_halves, world_T_ref, world_T_srcs, K_b33)
+        hooks.done("cost_volume")
+        extras: dict[str, torch.Tensor] = {"cost_volume": cost}
+        if flip:
+            features = tuple(torch.flip(f, dims=[-1]) for f in features)  # type: ignore[assignment]
+            cost = torch.flip(cost, dims=[-1])
+            image_b3hw = torch.flip(image_b3hw, dims=[-1])
+        with hooks.convs():
+            skips, bottom = self.encode(features, cost.to(features[0].dtype))
+        hooks.done("encoder")
+        extras["bottleneck"] = bottom
+        return self._finish(image_b3hw, skips, bottom, state, world_T_ref, K_b33, depth_hypothesis, hooks, extras)
+
+    def _finish(self, image_b3hw, skips, bottom, state, world_T_ref, K_b33, depth_hypothesis, hooks, extras
+                ) -> NetworkOutput:
+        """The pair network decodes the bottleneck."""
+        with hooks.convs():
+            depth = self.decode(image_b3hw, skips, bottom)
+        hooks.done("decoder")
+        return NetworkOutput(depth=depth, extras=extras)
+
+    # ---- full pass ----------------------------------------------------------------------------------------
     def forward(
         self,
         ref_image_b3hw: torch.Tensor,
@@ -189,21 +259,24 @@ class PairNet(nn.Module):
         world_T_srcs: Sequence[torch.Tensor] | torch.Tensor,
         K_b33: torch.Tensor,
         state: FusionState | None = None,
+        depth_hypothesis: torch.Tensor | None = None,
     ) -> NetworkOutput:
-        """Predict the reference view's depth.
+        """Predict the reference view's depth: features of every view, then :meth:`step`.
 
         Args:
             ref_image_b3hw: (B, 3, H, W) normalised reference image.
             src_images: M measurement images, a list of (B, 3, H, W) or a (B, M, 3, H, W) tensor.
             world_T_ref: (B, 4, 4) camera-to-world pose of the reference; world_T_srcs: M poses (list or (B, M, 4, 4)).
             K_b33: (B, 3, 3) intrinsics at the image resolution.
-            state: ignored by the pair network (accepted for a uniform API).
+            state: the fusion network's previous state (None = start of a sequence); ignored by the pair network.
+            depth_hypothesis: fusion only, see :meth:`FusionNet.fuse`.
         Returns:
-            :class:`NetworkOutput` with ``depth`` at all scales.
+            :class:`NetworkOutput` with ``depth`` at all scales (and the fusion network's next ``state``).
         """
-        skips, bottom, cost = self._encode_views(ref_image_b3hw, src_images, world_T_ref, world_T_srcs, K_b33)
-        depth = self.decode(ref_image_b3hw, skips, bottom)
-        return NetworkOutput(depth=depth, extras={"cost_volume": cost, "bottleneck": bottom})
+        features = self.features(ref_image_b3hw)
+        src_halves = [self.features(img)[0] for img in _as_list(src_images)]
+        return self.step(features, src_halves, world_T_ref, _as_list(world_T_srcs), K_b33, ref_image_b3hw, state,
+                         depth_hypothesis=depth_hypothesis)
 
 
 class FusionNet(PairNet):
@@ -273,8 +346,8 @@ class FusionNet(PairNet):
             (hidden, cell, intermediates)
         """
         extras: dict[str, torch.Tensor] = {}
-        if state is None:
-            hidden, cell = self.cell.initial_state(bottom)
+        if state is None:  # the recurrent state lives in the geometry dtype (K's)
+            hidden, cell = self.cell.initial_state(bottom.to(K_full_b33.dtype))
         elif self.arch.fusion == "naive":
             hidden, cell = state.hidden, state.cell
         else:
@@ -288,27 +361,19 @@ class FusionNet(PairNet):
         hidden, cell = self.cell(bottom, hidden, cell)
         return hidden, cell, extras
 
-    def forward(
-        self,
-        ref_image_b3hw: torch.Tensor,
-        src_images: Sequence[torch.Tensor] | torch.Tensor,
-        world_T_ref: torch.Tensor,
-        world_T_srcs: Sequence[torch.Tensor] | torch.Tensor,
-        K_b33: torch.Tensor,
-        state: FusionState | None = None,
-        depth_hypothesis: torch.Tensor | None = None,
-    ) -> NetworkOutput:
-        """As :meth:`PairNet.forward`, plus the recurrent ``state`` (None = start of a sequence).
-
-        Returns:
-            :class:`NetworkOutput` whose ``state`` feeds the next keyframe.
-        """
-        skips, bottom, cost = self._encode_views(ref_image_b3hw, src_images, world_T_ref, world_T_srcs, K_b33)
-        image_hw = (ref_image_b3hw.shape[-2], ref_image_b3hw.shape[-1])
-        hidden, cell, extras = self.fuse(bottom, state, world_T_ref, K_b33, image_hw, depth_hypothesis)
-        depth = self.decode(ref_image_b3hw, skips, hidden)
-        new_state = FusionState(hidden=hidden, cell=cell, depth_b1hw=depth.depth_full, world_T_cam=world_T_ref)
-        extras.update({"cost_volume": cost, "bottleneck": bottom})
+    def _finish(self, image_b3hw, skips, bottom, state, world_T_ref, K_b33, depth_hypothesis, hooks, extras
+                ) -> NetworkOutput:
+        """The fusion network runs the cell on the bottleneck and decodes the hidden state; returns the next state."""
+        image_hw = (image_b3hw.shape[-2], image_b3hw.shape[-1])
+        with hooks.geometry():
+            hidden, cell, fuse_extras = self.fuse(bottom, state, world_T_ref, K_b33, image_hw, depth_hypothesis)
+        hooks.done("state_warp_cell")
+        extras.update(fuse_extras)
+        with hooks.convs():
+            depth = self.decode(image_b3hw, skips, hidden.to(skips[0].dtype))
+        hooks.done("decoder")
+        new_state = FusionState(hidden=hidden, cell=cell, depth_b1hw=depth.depth_full.to(K_b33.dtype),
+                                world_T_cam=world_T_ref)
         return NetworkOutput(depth=depth, state=new_state, extras=extras)
 
 

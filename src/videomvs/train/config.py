@@ -184,7 +184,8 @@ class TrainConfigBase:
     """Where to train (auto: CUDA when available). Under torchrun each process takes the GPU of its LOCAL_RANK."""
     amp: Literal["auto", "off", "bf16", "fp16"] = "auto"
     """Mixed precision for the convolutions (geometry and loss stay float32): auto = bf16 on CUDA (fp16 + loss
-    scaling where bf16 is unsupported), off on CPU."""
+    scaling where bf16 is unsupported); on the CPU bf16 with a channels-last model when the CPU has AMX/AVX512-BF16
+    (several times faster there), else off. ``off`` trains in float32."""
     deterministic: bool = False
     """torch.use_deterministic_algorithms(True) (CPU training is deterministic anyway; needed for bit-exact GPU
     resumes)."""

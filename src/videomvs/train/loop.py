@@ -182,14 +182,32 @@ def resolve_device(kind: str, dist_info: DistInfo) -> torch.device:
 
 
 def resolve_amp(amp: str, device: torch.device) -> tuple[torch.dtype | None, bool]:
-    """(autocast dtype or None, whether a loss scaler is needed) for ``--amp``."""
-    if amp == "off" or (amp == "auto" and device.type != "cuda"):
+    """(autocast dtype or None, whether a loss scaler is needed) for ``--amp``.
+
+    ``auto``: bf16 on CUDA (fp16 + loss scaling where bf16 is unsupported); on the CPU bf16 when the CPU has native
+    bf16 instructions (AMX-BF16 / AVX512-BF16, :func:`videomvs.models.inference.bf16_supported`), else off."""
+    if amp == "off":
         return None, False
+    if amp == "auto" and device.type != "cuda":
+        from videomvs.models.inference import bf16_supported
+
+        return (torch.bfloat16, False) if bf16_supported() else (None, False)
     if amp == "auto":
         return (torch.bfloat16, False) if torch.cuda.is_bf16_supported() else (torch.float16, True)
     if amp == "bf16":
         return torch.bfloat16, False
     return torch.float16, device.type == "cuda"
+
+
+def _amp_text(amp: str, amp_dtype: torch.dtype | None, device: torch.device) -> str:
+    """How the run's precision was chosen, for the log."""
+    name = {torch.bfloat16: "bf16", torch.float16: "fp16"}.get(amp_dtype, "off") if amp_dtype is not None else "off"
+    if amp != "auto":
+        return f"{name} (--amp {amp})"
+    if device.type == "cpu":
+        why = "this CPU has AMX/AVX512-BF16" if amp_dtype is not None else "this CPU has no native bf16"
+        return f"{name} (--amp auto: {why}; --amp off for float32)"
+    return f"{name} (--amp auto)"
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -592,6 +610,8 @@ def _train(cfg: AnyTrainConfig, resuming: bool, run: Path, dist_info: DistInfo) 
         if resuming:
             notes.append(f"--resume: no checkpoint in {run} yet, starting from step 0")
     model.to(device)
+    if amp_dtype is not None and device.type == "cpu":  # oneDNN's fast bf16 convolutions want NHWC end to end
+        model.to(memory_format=torch.channels_last)
     _barrier(dist_info)
 
     if dist_info.is_main:
@@ -605,7 +625,7 @@ def _train(cfg: AnyTrainConfig, resuming: bool, run: Path, dist_info: DistInfo) 
     for note in notes:
         _log(f"  {note}", dist_info)
     _log(f"  {sum(p.numel() for p in model.parameters()):,} parameters; {dist_info.world_size} process(es) on "
-         f"{device}; AMP {amp_dtype if amp_dtype is not None else 'off'}; stages "
+         f"{device}; AMP {_amp_text(cfg.amp, amp_dtype, device)}; stages "
          + ", ".join(f"{s.name} ({s.steps})" for s in stages), dist_info)
 
     if state is not None:
@@ -645,7 +665,7 @@ def _train(cfg: AnyTrainConfig, resuming: bool, run: Path, dist_info: DistInfo) 
                 "stage_name": stages[stage_k].name,
                 "stage_step": stage_done,
                 "next_batch": global_step,
-                "model": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+                "model": {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()},
                 "optimizer": optimizer.state_dict(),
                 "scaler": scaler.state_dict() if scaler is not None else None,
                 "rng": rng_all,

@@ -8,8 +8,9 @@ carrying the recurrent state, and the hidden state is warped with ground-truth d
 1/32 by nearest sampling) or with the network's own previous prediction, detached (``warp="pred"``).
 
 Both are ``nn.Module`` s wrapping the network so that :class:`torch.nn.parallel.DistributedDataParallel` can wrap
-them. Under mixed precision the convolutions run in the autocast dtype, while the plane-sweep cost volume, the
-hidden-state warp and the recurrent cell run in float32 (poses and pixel coordinates need it).
+them. Both run the network's one step (:meth:`videomvs.models.PairNet.step`). Under mixed precision the
+convolutions run in the autocast dtype, while the plane-sweep cost volume (the fused kernel; its sample positions
+are float64), the hidden-state warp and the recurrent cell run in float32 (poses and pixel coordinates need it).
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from torch import nn
 
 from videomvs import geometry
 from videomvs.models import FusionState, PairNet
+from videomvs.models.networks import StepHooks
 from videomvs.train.loss import cost_volume_matching_loss, inverse_depth_l1, multiscale_inverse_depth_loss
 
 
@@ -55,13 +57,30 @@ class _Objective(nn.Module):
             return contextlib.nullcontext()
         return torch.autocast(self._device_type(like), enabled=False)
 
+    def hooks(self, like: torch.Tensor) -> StepHooks:
+        """Precision contexts of :meth:`~videomvs.models.PairNet.step`: autocast for the convolutions, off for the
+        geometry and the recurrent cell."""
+        return StepHooks(convs=lambda: self.autocast(like), geometry=lambda: self.full_precision(like))
+
     def batched_features(self, images_bl3hw: torch.Tensor) -> list[tuple[torch.Tensor, ...]]:
-        """FPN features of every frame, computed in one batch; returns L tuples of (B, C, h, w) levels."""
+        """FPN features of every frame, computed in one batch; returns L tuples of (B, C, h, w) levels.
+
+        A model in ``channels_last`` (CPU bfloat16 training) gets its images in that layout too."""
         b, length = images_bl3hw.shape[:2]
+        flat = images_bl3hw.flatten(0, 1)
+        if is_channels_last(self.model):
+            flat = flat.contiguous(memory_format=torch.channels_last)
         with self.autocast(images_bl3hw):
-            levels = self.model.features(images_bl3hw.flatten(0, 1))
+            levels = self.model.features(flat)
         levels = [lv.view(b, length, *lv.shape[1:]) for lv in levels]
         return [tuple(lv[:, i] for lv in levels) for i in range(length)]
+
+
+def is_channels_last(model: nn.Module) -> bool:
+    """True when the model's first convolution weight is in ``channels_last`` layout."""
+    conv = next((m for m in model.modules() if isinstance(m, nn.Conv2d)), None)
+    return conv is not None and conv.weight.is_contiguous(memory_format=torch.channels_last) and not (
+        conv.weight.is_contiguous())
 
 
 def _check_batch(images: torch.Tensor, depths: torch.Tensor, poses: torch.Tensor, K: torch.Tensor) -> None:
@@ -113,35 +132,24 @@ class PairObjective(_Objective):
             raise ValueError(f"pair training needs 2 frames per sample, got {images.shape[1]}")
         feats = self.batched_features(images)
         directions = [(0, 1), (1, 0)] if self.two_way else [(1, 0)]
+        hooks = self.hooks(images)
         loss = images.new_zeros((), dtype=torch.float32)
         info: dict[str, torch.Tensor] = {}
         l1_sum = images.new_zeros((), dtype=torch.float32)
         l1_count = images.new_zeros((), dtype=torch.float32)
         for ref, src in directions:
-            with self.full_precision(images):
-                cost = self.model.cost_volume(
-                    feats[ref][0].float(), [feats[src][0].float()], world_T_cam[:, ref], [world_T_cam[:, src]], K
-                )
-                loss = loss + self.cost_loss(cost, depths[:, ref])
-            ref_feats = feats[ref]
-            image = images[:, ref]
-            depth = depths[:, ref]
             flipped = bool(flips[ref]) if flips is not None else False
-            if flipped:
-                ref_feats = tuple(torch.flip(f, dims=[-1]) for f in ref_feats)
-                cost = torch.flip(cost, dims=[-1])
-                image = torch.flip(image, dims=[-1])
-                depth = torch.flip(depth, dims=[-1])
-            with self.autocast(images):
-                skips, bottom = self.model.encode(ref_feats, cost)
-                out = self.model.decode(image, skips, bottom)
+            out = self.model.step(feats[ref], [feats[src][0]], world_T_cam[:, ref], [world_T_cam[:, src]], K,
+                                  images[:, ref], flip=flipped, hooks=hooks)
+            depth = torch.flip(depths[:, ref], dims=[-1]) if flipped else depths[:, ref]
             with self.full_precision(images):
-                inverse = [inv.float() for inv in out.inverse_depths]
+                loss = loss + self.cost_loss(out.extras["cost_volume"].float(), depths[:, ref])
+                inverse = [inv.float() for inv in out.depth.inverse_depths]
                 loss = loss + multiscale_inverse_depth_loss(inverse, depth)
                 s, n = inverse_depth_l1(inverse[-1].detach(), depth)
             l1_sum, l1_count = l1_sum + s, l1_count + n
             if ref == 1:
-                pred = out.depths[-1].detach().float()
+                pred = out.depth.depths[-1].detach().float()
                 info["depth"] = torch.flip(pred, dims=[-1]) if flipped else pred
         info["l1_inv_sum"] = l1_sum
         info["l1_inv_count"] = l1_count
@@ -184,6 +192,7 @@ class FusionObjective(_Objective):
         _check_batch(images, depths, world_T_cam, K)
         b, length, _, height, width = images.shape
         feats = self.batched_features(images)
+        hooks = self.hooks(images)
         state: FusionState | None = None
         loss = images.new_zeros((), dtype=torch.float32)
         l1_sum = images.new_zeros((), dtype=torch.float32)
@@ -191,27 +200,21 @@ class FusionObjective(_Objective):
         pred = None
         for i in range(1, length):
             pose = world_T_cam[:, i]
+            hypothesis = None
+            if state is not None and self.warp == "gt":
+                hypothesis = geometry.downsample_nearest(depths[:, i], 32)
+            out = self.model.step(feats[i], [feats[i - 1][0]], pose, [world_T_cam[:, i - 1]], K, images[:, i], state,
+                                  depth_hypothesis=hypothesis, hooks=hooks)
             with self.full_precision(images):
-                cost = self.model.cost_volume(feats[i][0].float(), [feats[i - 1][0].float()], pose,
-                                              [world_T_cam[:, i - 1]], K)
-                loss = loss + self.cost_loss(cost, depths[:, i])
-            with self.autocast(images):
-                skips, bottom = self.model.encode(feats[i], cost)
-            with self.full_precision(images):
-                hypothesis = None
-                if state is not None and self.warp == "gt":
-                    hypothesis = geometry.downsample_nearest(depths[:, i], 32)
-                hidden, cell, _ = self.model.fuse(bottom.float(), state, pose, K, (height, width),
-                                                  depth_hypothesis=hypothesis)
-            with self.autocast(images):
-                out = self.model.decode(images[:, i], skips, hidden)
-            with self.full_precision(images):
-                inverse = [inv.float() for inv in out.inverse_depths]
+                loss = loss + self.cost_loss(out.extras["cost_volume"].float(), depths[:, i])
+                inverse = [inv.float() for inv in out.depth.inverse_depths]
                 loss = loss + multiscale_inverse_depth_loss(inverse, depths[:, i])
                 s, n = inverse_depth_l1(inverse[-1].detach(), depths[:, i])
             l1_sum, l1_count = l1_sum + s, l1_count + n
-            pred = out.depths[-1].float()
-            state = FusionState(hidden=hidden, cell=cell, depth_b1hw=pred.detach(), world_T_cam=pose)
+            pred = out.depth.depths[-1].float()
+            assert out.state is not None
+            state = FusionState(hidden=out.state.hidden, cell=out.state.cell, depth_b1hw=pred.detach(),
+                                world_T_cam=pose)
         assert pred is not None
         return loss, {"depth": pred.detach(), "l1_inv_sum": l1_sum, "l1_inv_count": l1_count}
 

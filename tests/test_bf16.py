@@ -1,0 +1,129 @@
+"""bfloat16 inference: BatchNorm folding, the prepared network's layout and dtypes, accuracy against float32 on real
+frames with the bundled weights and with the official-recipe paper networks, and ``--dtype bfloat16`` end to end."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+
+import numpy as np
+import pytest
+import torch
+
+from _conformance import HOLOLENS, VIDEOMVS, build_official_weights
+from videomvs.models import build_network
+from videomvs.models.inference import fold_batchnorms, for_inference, geometry_dtype, torch_dtype
+from videomvs.online import OnlineDepthPredictor
+from videomvs.weights import bundled_weights, load_weights
+
+
+def _randomise_batchnorms(model: torch.nn.Module) -> None:
+    gen = torch.Generator().manual_seed(0)
+    for m in model.modules():
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.copy_(0.1 * torch.randn(m.running_mean.shape, generator=gen))
+            m.running_var.copy_(0.5 + torch.rand(m.running_var.shape, generator=gen))
+            m.weight.data.copy_(1 + 0.1 * torch.randn(m.weight.shape, generator=gen))
+            m.bias.data.copy_(0.1 * torch.randn(m.bias.shape, generator=gen))
+
+
+def test_dtype_names():
+    assert torch_dtype("bfloat16") is torch.bfloat16 and torch_dtype("float64") is torch.float64
+    assert geometry_dtype(torch.bfloat16) is torch.float32 and geometry_dtype(torch.float64) is torch.float64
+    with pytest.raises(ValueError, match="unknown dtype"):
+        torch_dtype("int8")
+
+
+def test_folding_batchnorms_keeps_the_float64_function():
+    torch.manual_seed(0)
+    model = build_network("pair", n_planes=8, hyper_channels=4).double().eval()
+    _randomise_batchnorms(model)
+    x = torch.randn(1, 3, 64, 64, dtype=torch.float64)
+    before = model.features(x)
+    n_bn = sum(isinstance(m, torch.nn.BatchNorm2d) for m in model.modules())
+    assert fold_batchnorms(model) == n_bn  # every BatchNorm of this architecture follows a convolution
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in model.modules())
+    for a, b in zip(before, model.features(x)):
+        assert torch.allclose(a, b, rtol=1e-10, atol=1e-12)
+
+
+def test_prepared_network_layout_and_dtypes():
+    model = build_network("fusion", n_planes=8, hyper_channels=4).eval()
+    prepared = for_inference(model, torch.bfloat16)
+    assert prepared is not model and any(isinstance(m, torch.nn.BatchNorm2d) for m in model.modules())
+    conv = prepared.encoder.aggregator0[0]
+    assert conv.weight.dtype == torch.bfloat16
+    assert conv.weight.is_contiguous(memory_format=torch.channels_last)
+    head = prepared.decoder.head_full.head[0]
+    assert head.weight.dtype == torch.float32  # depth heads stay float32, never rounded
+    assert torch.equal(head.weight, model.decoder.head_full[0].weight)
+    assert for_inference(model, torch.float32) is model
+
+
+def _stream_depths(model, dtype, frames, K, image_size, network_size):
+    predictor = OnlineDepthPredictor(model, K, image_size, network_size=network_size, dtype=dtype, keep_outputs=True)
+    out = []
+    for i, (image, pose) in enumerate(frames):
+        p = predictor.step(image, pose, index=i)
+        if p is not None:
+            out.append(p)
+    return out
+
+
+def _hololens_frames(n: int):
+    from videomvs.data.scene import load_scene
+
+    scene = load_scene(HOLOLENS, check_files=False, max_frames=n)
+    return scene, [(scene.image(i), scene.world_T_cam[i]) for i in range(n)]
+
+
+def test_bundled_fusion_bf16_close_to_float32_on_hololens():
+    scene, frames = _hololens_frames(40)
+    model = load_weights(bundled_weights("fusion"))
+    size = tuple(model.weights_metadata["provenance"]["input_size"])
+    fp32 = _stream_depths(model, torch.float32, frames, scene.K, scene.image_size, size)
+    bf16 = _stream_depths(model, torch.bfloat16, frames, scene.K, scene.image_size, size)
+    assert len(fp32) == len(bf16) >= 10
+    assert [p.index for p in fp32] == [p.index for p in bf16]
+    r = np.concatenate([(np.abs(b.depth_hw - a.depth_hw) / a.depth_hw).ravel() for a, b in zip(fp32, bf16)])
+    assert np.isfinite(r).all()
+    assert np.median(r) < 0.02 and np.percentile(r, 99) < 0.15
+    state = bf16[-1].output.state
+    assert state.hidden.dtype == torch.float32 and state.depth_b1hw.dtype == torch.float32  # state stays float32
+    assert bf16[-1].output.depth.depth_full.dtype == torch.float32
+
+
+@pytest.fixture(scope="module")
+def official(tmp_path_factory):
+    return build_official_weights(tmp_path_factory.mktemp("official-bf16"))
+
+
+def test_paper_networks_bf16_no_worse_than_a_plain_cast(official):
+    """The conformance recipe weights (paper networks, untrained and numerically sensitive: a plain bf16 cast moves
+    their depth by ~20 % median) on the fixture's keyframes: the prepared bf16 network is no worse than the plain
+    cast, and finite."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    from bf16_accuracy import relative_differences
+
+    for network in ("pair", "fusion"):
+        model = load_weights(official[network], network=network)
+        fast = relative_differences(model, for_inference(model, torch.bfloat16), network, plain=False, limit=4)
+        naive = relative_differences(model, load_weights(official[network], network=network).to(torch.bfloat16),
+                                     network, plain=True, limit=4)
+        assert np.isfinite(fast).all()
+        assert np.median(fast) <= 1.1 * np.median(naive), network
+
+
+def test_predict_bfloat16_end_to_end(tmp_path):
+    out = tmp_path / "bf16"
+    proc = subprocess.run(VIDEOMVS + ["predict", str(HOLOLENS), "--out", str(out), "--max-frames", "30",
+                                      "--dtype", "bfloat16", "--no-progress", "--threads", "2"],
+                          capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert 0.0 < metrics["mean"]["abs_rel"] < 0.6
+    config = json.loads((out / "config.json").read_text())
+    assert "bfloat16" in json.dumps(config)
