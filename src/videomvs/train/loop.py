@@ -474,13 +474,19 @@ def recalibration_batches(dataset: TrainingDataset, cfg: AnyTrainConfig, device:
 def recalibrate_bn(objective: torch.nn.Module, dataset: TrainingDataset, cfg: AnyTrainConfig,
                    device: torch.device) -> int:
     """Re-estimate every BatchNorm's statistics (:func:`videomvs.train.batchnorm.recalibrate_batchnorm`) over
-    :func:`recalibration_batches`; returns the number of batches."""
+    :func:`recalibration_batches`; returns the number of batches. The statistics are always estimated in float32
+    (autocast off), so that a run with ``--amp bf16`` and ``export-weights --recalibrate-bn`` get the same ones."""
     from videomvs.train.batchnorm import recalibrate_batchnorm
 
     def forward(batch: dict[str, torch.Tensor]) -> None:
         objective(batch["images"], batch["depths"], batch["world_T_cam"], batch["K"], None)
 
-    return recalibrate_batchnorm(objective.model, forward, recalibration_batches(dataset, cfg, device))
+    amp_dtype = getattr(objective, "amp_dtype", None)
+    objective.amp_dtype = None
+    try:
+        return recalibrate_batchnorm(objective.model, forward, recalibration_batches(dataset, cfg, device))
+    finally:
+        objective.amp_dtype = amp_dtype
 
 
 @torch.no_grad()
