@@ -5,13 +5,9 @@ ConvLSTM at the bottleneck whose hidden state is warped between frames.
 See ``docs/conventions.md`` for frames, axes and units.
 """
 
-import os as _os
+from videomvs._openmp import choose_wait_policy as _choose_wait_policy
 
-# OpenMP worker threads sleep instead of spin-waiting between parallel regions. With spinning (libgomp's default)
-# torch's threads starve when another process shares the cores (measured here: `predict` 8–11× slower on 2 threads
-# than on 1); passive waiting costs little when the machine is idle. It must be set before torch loads its OpenMP
-# runtime, so it takes effect for the command line and for `import videomvs` before `import torch`; an explicit
-# OMP_WAIT_POLICY in the environment wins.
-_os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+# OpenMP threads sleep instead of spin-waiting when other processes are busy on the cores (videomvs._openmp).
+_choose_wait_policy()
 
 __version__ = "0.1.0"

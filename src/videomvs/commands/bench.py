@@ -40,7 +40,9 @@ class BenchConfig:
     warmup: int = 3
     """Keyframes run before measuring."""
     threads: int | None = None
-    """CPU threads for torch (default: torch's choice)."""
+    """CPU threads for torch (default: torch's choice, one per core). The OpenMP wait policy is chosen at start:
+    passive (waiting threads sleep) when other processes are busy on the cores, else spinning (faster when idle);
+    OMP_WAIT_POLICY in the environment overrides it (docs/speed.md)."""
     json: bool = False
     """Print one JSON object (ms_per_keyframe, peak_rss_mb, per-stage medians) instead of a table."""
 

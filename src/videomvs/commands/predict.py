@@ -54,7 +54,9 @@ class PredictConfig:
     max_depth: float | None = None
     """Ignore ground truth beyond this depth (metres) in the metrics."""
     threads: int | None = None
-    """CPU threads for torch (default: torch's choice)."""
+    """CPU threads for torch (default: torch's choice, one per core). The OpenMP wait policy is chosen at start:
+    passive (waiting threads sleep) when other processes are busy on the cores, else spinning (faster when idle);
+    OMP_WAIT_POLICY in the environment overrides it (docs/speed.md)."""
     rerun: Path | None = None
     """Also write a rerun recording (.rrd) of the trajectory, images, depth and point clouds."""
     rerun_recording_id: str | None = None
