@@ -127,3 +127,20 @@ def test_predict_bfloat16_end_to_end(tmp_path):
     assert 0.0 < metrics["mean"]["abs_rel"] < 0.6
     config = json.loads((out / "config.json").read_text())
     assert "bfloat16" in json.dumps(config)
+
+
+def test_prepacked_conv_equals_the_plain_conv():
+    from videomvs.models.inference import PrepackedConv2d
+
+    torch.manual_seed(0)
+    conv = torch.nn.Conv2d(64, 128, 3, padding=1).to(torch.bfloat16).to(memory_format=torch.channels_last)
+    x = torch.randn(1, 64, 4, 5).to(torch.bfloat16).contiguous(memory_format=torch.channels_last)
+    packed = PrepackedConv2d(conv)
+    assert packed.weight is conv.weight and conv.weight.numel() >= 128 * 4 * 5  # takes the pre-packed path
+    with torch.inference_mode():
+        a, b = conv(x).float(), packed(x)
+    assert b.is_contiguous(memory_format=torch.channels_last) and b.dtype == torch.bfloat16
+    assert float((b.float() - a).abs().max()) <= 0.02 * float(a.abs().max())
+    big = torch.randn(1, 64, 32, 32).to(torch.bfloat16).contiguous(memory_format=torch.channels_last)
+    with torch.inference_mode():
+        assert torch.equal(packed(big), conv(big))  # large outputs take the plain path

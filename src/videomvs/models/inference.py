@@ -63,6 +63,53 @@ class _Float32Head(nn.Module):
         return self.head(x.float())
 
 
+class PrepackedConv2d(nn.Module):
+    """A reduced-precision ``Conv2d`` that also keeps its weight pre-packed in oneDNN's blocked layout.
+
+    A plain channels-last bfloat16 convolution reorders its weight into oneDNN's blocked layout on every call; for
+    the convolutions at the coarse levels (the ConvLSTM's 3×3 1024 → 2048 gate convolution has 19 M weights for 80
+    output pixels) that reorder is most of the time (measured: 23.7 ms plain, 3.1 ms pre-packed). The pre-packed
+    path is taken when the weight has more elements than the output, else the plain one (cheaper layout
+    conversions). Same weights, same values up to the summation order.
+    """
+
+    def __init__(self, conv: nn.Conv2d) -> None:
+        super().__init__()
+        self.plain = conv
+        dtype = conv.weight.dtype
+        with torch.no_grad():
+            self.packed_weight = torch._C._nn.mkldnn_reorder_conv2d_weight(
+                conv.weight.detach().float().contiguous().to_mkldnn(dtype), list(conv.padding), list(conv.stride),
+                list(conv.dilation), conv.groups)
+            bias = conv.bias.detach().float() if conv.bias is not None else conv.weight.new_zeros(
+                conv.out_channels, dtype=torch.float32)
+            self.packed_bias = bias.to_mkldnn()  # float32 bias, as torch.utils.mkldnn keeps it for accuracy
+
+    @property
+    def weight(self) -> torch.Tensor:
+        return self.plain.weight
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        p = self.plain
+        out_pixels = p.out_channels * (x.shape[-2] // p.stride[0]) * (x.shape[-1] // p.stride[1]) * x.shape[0]
+        if x.device.type != "cpu" or p.weight.numel() < out_pixels:
+            return p(x)
+        y = torch.mkldnn_convolution(x.to(p.weight.dtype).to_mkldnn(), self.packed_weight, self.packed_bias,
+                                     list(p.padding), list(p.stride), list(p.dilation), p.groups)
+        return y.to_dense().contiguous(memory_format=torch.channels_last)
+
+
+def _prepack_convs(module: nn.Module) -> int:
+    """Wrap every ungrouped ``Conv2d`` of ``module`` (in place) in :class:`PrepackedConv2d`; returns the count."""
+    count = 0
+    for parent in list(module.modules()):
+        for name, child in list(parent.named_children()):
+            if isinstance(child, nn.Conv2d) and child.groups == 1 and child.weight.numel() >= 65536:
+                setattr(parent, name, PrepackedConv2d(child))
+                count += 1
+    return count
+
+
 def fold_batchnorms(module: nn.Module) -> int:
     """Fold every eval-mode ``BatchNorm2d`` that directly follows a ``Conv2d`` inside an ``nn.Sequential`` into that
     convolution (the BatchNorm becomes ``nn.Identity``), in place. Returns the number folded."""
@@ -78,12 +125,19 @@ def fold_batchnorms(module: nn.Module) -> int:
     return folded
 
 
+def prepared_on_cpu(model: nn.Module) -> bool:
+    """True when the model's parameters are on the CPU (where oneDNN pre-packing applies)."""
+    first = next(model.parameters(), None)
+    return first is not None and first.device.type == "cpu"
+
+
 def for_inference(model: nn.Module, dtype: torch.dtype) -> nn.Module:
     """The network ready to run in ``dtype`` (eval mode).
 
     float32 / float64: the model itself, cast (no copy when it already has that dtype). bfloat16 / float16: a
-    copy with BatchNorms folded (in float32), convolutions cast and in ``channels_last``, depth heads in float32;
-    the state-dict keys of the copy differ (it is for inference only, never saved).
+    copy with BatchNorms folded (in float32), convolutions cast and in ``channels_last`` (on the CPU the large ones
+    also pre-packed, :class:`PrepackedConv2d`), depth heads in float32; the state-dict keys of the copy differ (it
+    is for inference only, never saved).
     """
     model = model.eval()
     if dtype not in REDUCED:
@@ -95,6 +149,8 @@ def for_inference(model: nn.Module, dtype: torch.dtype) -> nn.Module:
     for name in heads:  # detached while the rest is cast, so their weights are never rounded
         setattr(decoder, name, nn.Identity())
     prepared = prepared.to(dtype).to(memory_format=torch.channels_last)
+    if prepared_on_cpu(prepared):
+        _prepack_convs(prepared)
     for name, head in heads.items():
         setattr(decoder, name, _Float32Head(head.to(memory_format=torch.channels_last)))
     prepared.inference_dtype = dtype  # type: ignore[attr-defined]
