@@ -73,7 +73,7 @@ def main() -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; median s/step over {args.steps} steps")
-    print(f"| configuration | float32 s/step | bf16 fast path s/step | speed-up |")
+    print("| configuration | float32 s/step | bf16 fast path s/step | speed-up |")
     print("|---|---|---|---|")
     for row in args.rows:
         variants = {name: _setup(row, fast) for name, fast in (("fp32", False), ("bf16", True))}

@@ -129,18 +129,22 @@ def test_predict_bfloat16_end_to_end(tmp_path):
     assert "bfloat16" in json.dumps(config)
 
 
-def test_prepacked_conv_equals_the_plain_conv():
-    from videomvs.models.inference import PrepackedConv2d
+def test_fused_convolutions_equal_the_plain_modules():
+    from videomvs.models.inference import FusedConv2d, fuse_convolutions
 
     torch.manual_seed(0)
-    conv = torch.nn.Conv2d(64, 128, 3, padding=1).to(torch.bfloat16).to(memory_format=torch.channels_last)
-    x = torch.randn(1, 64, 4, 5).to(torch.bfloat16).contiguous(memory_format=torch.channels_last)
-    packed = PrepackedConv2d(conv)
-    assert packed.weight is conv.weight and conv.weight.numel() >= 128 * 4 * 5  # takes the pre-packed path
-    with torch.inference_mode():
-        a, b = conv(x).float(), packed(x)
-    assert b.is_contiguous(memory_format=torch.channels_last) and b.dtype == torch.bfloat16
-    assert float((b.float() - a).abs().max()) <= 0.02 * float(a.abs().max())
-    big = torch.randn(1, 64, 32, 32).to(torch.bfloat16).contiguous(memory_format=torch.channels_last)
-    with torch.inference_mode():
-        assert torch.equal(packed(big), conv(big))  # large outputs take the plain path
+    for shape, conv in (((1, 64, 4, 5), torch.nn.Conv2d(64, 128, 3, padding=1)),
+                        ((2, 32, 33, 40), torch.nn.Conv2d(32, 32, 5, padding=2, stride=2, groups=32, bias=False))):
+        block = torch.nn.Sequential(conv, torch.nn.Identity(), torch.nn.ReLU(inplace=True))
+        block = block.to(torch.bfloat16).to(memory_format=torch.channels_last).eval()
+        x = torch.randn(shape).to(torch.bfloat16).contiguous(memory_format=torch.channels_last)
+        with torch.inference_mode():
+            expected = block(x.clone())
+            fused = torch.nn.Sequential(*block)  # same modules, replaced in place below
+            assert fuse_convolutions(fused) == 1
+            assert isinstance(fused[0], FusedConv2d) and fused[0].relu and isinstance(fused[2], torch.nn.Identity)
+            got = fused(x)
+            again = fused(x)  # the packed weight is reused
+        assert got.is_contiguous(memory_format=torch.channels_last) and got.dtype == torch.bfloat16
+        assert float((got.float() - expected.float()).abs().max()) <= 0.02 * float(expected.abs().max())
+        assert torch.equal(got, again)

@@ -63,50 +63,72 @@ class _Float32Head(nn.Module):
         return self.head(x.float())
 
 
-class PrepackedConv2d(nn.Module):
-    """A reduced-precision ``Conv2d`` that also keeps its weight pre-packed in oneDNN's blocked layout.
+class FusedConv2d(nn.Module):
+    """A reduced-precision ``Conv2d`` (optionally followed by ReLU) run as one oneDNN call with a pre-packed weight.
 
-    A plain channels-last bfloat16 convolution reorders its weight into oneDNN's blocked layout on every call; for
-    the convolutions at the coarse levels (the ConvLSTM's 3×3 1024 → 2048 gate convolution has 19 M weights for 80
-    output pixels) that reorder is most of the time (measured: 23.7 ms plain, 3.1 ms pre-packed). The pre-packed
-    path is taken when the weight has more elements than the output, else the plain one (cheaper layout
-    conversions). Same weights, same values up to the summation order.
+    A plain channels-last bfloat16 convolution reorders its weight into oneDNN's blocked layout on every call and
+    the ReLU is a second pass over the output; at the coarse levels the reorder is most of the time (the ConvLSTM's
+    3×3 1024 → 2048 gate convolution: 23.7 ms plain, 3.1 ms pre-packed), at full resolution the ReLU pass is
+    (measured: conv + ReLU 25 ms, fused 8–11 ms, under load). The weight is packed once per input shape
+    (``torch.ops.mkldnn._reorder_convolution_weight``), the convolution and ReLU run in
+    ``torch.ops.mkldnn._convolution_pointwise`` (the kernels torch's inductor uses on the CPU). Same values as
+    ``relu(conv(x))``. Falls back to the plain module off the CPU.
     """
 
-    def __init__(self, conv: nn.Conv2d) -> None:
+    def __init__(self, conv: nn.Conv2d, relu: bool) -> None:
         super().__init__()
         self.plain = conv
-        dtype = conv.weight.dtype
-        with torch.no_grad():
-            self.packed_weight = torch._C._nn.mkldnn_reorder_conv2d_weight(
-                conv.weight.detach().float().contiguous().to_mkldnn(dtype), list(conv.padding), list(conv.stride),
-                list(conv.dilation), conv.groups)
-            bias = conv.bias.detach().float() if conv.bias is not None else conv.weight.new_zeros(
-                conv.out_channels, dtype=torch.float32)
-            self.packed_bias = bias.to_mkldnn()  # float32 bias, as torch.utils.mkldnn keeps it for accuracy
+        self.relu = relu
+        self._packed: dict[tuple[int, ...], torch.Tensor] = {}
 
     @property
     def weight(self) -> torch.Tensor:
         return self.plain.weight
 
+    def extra_repr(self) -> str:
+        return f"relu={self.relu}"
+
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         p = self.plain
-        out_pixels = p.out_channels * (x.shape[-2] // p.stride[0]) * (x.shape[-1] // p.stride[1]) * x.shape[0]
-        if x.device.type != "cpu" or p.weight.numel() < out_pixels:
-            return p(x)
-        y = torch.mkldnn_convolution(x.to(p.weight.dtype).to_mkldnn(), self.packed_weight, self.packed_bias,
-                                     list(p.padding), list(p.stride), list(p.dilation), p.groups)
-        return y.to_dense().contiguous(memory_format=torch.channels_last)
+        if x.device.type != "cpu" or isinstance(p.padding, str):
+            y = p(x)
+            return torch.relu(y) if self.relu else y
+        key = tuple(x.shape)
+        packed = self._packed.get(key)
+        if packed is None:
+            packed = torch.ops.mkldnn._reorder_convolution_weight(
+                p.weight, list(p.padding), list(p.stride), list(p.dilation), p.groups, list(key))
+            self._packed[key] = packed
+        x = x.to(p.weight.dtype).contiguous(memory_format=torch.channels_last)
+        return torch.ops.mkldnn._convolution_pointwise(
+            x, packed, p.bias, list(p.padding), list(p.stride), list(p.dilation), p.groups,
+            "relu" if self.relu else "none", [], "")
 
 
-def _prepack_convs(module: nn.Module) -> int:
-    """Wrap every ungrouped ``Conv2d`` of ``module`` (in place) in :class:`PrepackedConv2d`; returns the count."""
+def fuse_convolutions(module: nn.Module) -> int:
+    """Replace every ``Conv2d`` of ``module`` by :class:`FusedConv2d` (in place), taking in a ReLU that follows it
+    inside an ``nn.Sequential`` (``nn.Identity`` between them, e.g. a folded BatchNorm, is skipped); returns the
+    number of convolutions replaced."""
     count = 0
     for parent in list(module.modules()):
-        for name, child in list(parent.named_children()):
-            if isinstance(child, nn.Conv2d) and child.groups == 1 and child.weight.numel() >= 65536:
-                setattr(parent, name, PrepackedConv2d(child))
-                count += 1
+        if isinstance(parent, FusedConv2d):
+            continue
+        names = list(parent._modules)
+        for i, name in enumerate(names):
+            child = parent._modules[name]
+            if not isinstance(child, nn.Conv2d):
+                continue
+            relu_name = None
+            if isinstance(parent, nn.Sequential):
+                j = i + 1
+                while j < len(names) and isinstance(parent._modules[names[j]], nn.Identity):
+                    j += 1
+                if j < len(names) and isinstance(parent._modules[names[j]], nn.ReLU):
+                    relu_name = names[j]
+            parent._modules[name] = FusedConv2d(child, relu=relu_name is not None)
+            if relu_name is not None:
+                parent._modules[relu_name] = nn.Identity()
+            count += 1
     return count
 
 
@@ -135,9 +157,9 @@ def for_inference(model: nn.Module, dtype: torch.dtype) -> nn.Module:
     """The network ready to run in ``dtype`` (eval mode).
 
     float32 / float64: the model itself, cast (no copy when it already has that dtype). bfloat16 / float16: a
-    copy with BatchNorms folded (in float32), convolutions cast and in ``channels_last`` (on the CPU the large ones
-    also pre-packed, :class:`PrepackedConv2d`), depth heads in float32; the state-dict keys of the copy differ (it
-    is for inference only, never saved).
+    copy with BatchNorms folded (in float32), convolutions cast and in ``channels_last`` (on the CPU fused with their
+    ReLU and run with pre-packed weights, :class:`FusedConv2d`), depth heads in float32; the state-dict keys of the
+    copy differ (it is for inference only, never saved).
     """
     model = model.eval()
     if dtype not in REDUCED:
@@ -149,8 +171,8 @@ def for_inference(model: nn.Module, dtype: torch.dtype) -> nn.Module:
     for name in heads:  # detached while the rest is cast, so their weights are never rounded
         setattr(decoder, name, nn.Identity())
     prepared = prepared.to(dtype).to(memory_format=torch.channels_last)
-    if prepared_on_cpu(prepared):
-        _prepack_convs(prepared)
+    if prepared_on_cpu(prepared) and torch.backends.mkldnn.is_available():
+        fuse_convolutions(prepared)
     for name, head in heads.items():
         setattr(decoder, name, _Float32Head(head.to(memory_format=torch.channels_last)))
     prepared.inference_dtype = dtype  # type: ignore[attr-defined]
