@@ -39,3 +39,12 @@ def check_same(ref: torch.Tensor, *others: tuple[torch.Tensor, str]) -> None:
             raise TypeError(f"{name} has dtype {t.dtype}, expected {ref.dtype} (all inputs must share one dtype)")
         if t.device != ref.device:
             raise ValueError(f"{name} is on {t.device}, expected {ref.device}")
+
+
+def check_frame_count(src_features: Sequence[object], world_T_srcs: Sequence[object]) -> None:
+    """At least one measurement frame, and one pose per frame."""
+    if len(src_features) == 0 or len(src_features) != len(world_T_srcs):
+        raise ValueError(
+            f"need ≥ 1 measurement frame and one pose per frame, got {len(src_features)} features and "
+            f"{len(world_T_srcs)} poses"
+        )

@@ -43,6 +43,21 @@ def _positions(A, b, inv_depths, x, y, sx, sy, ix, iy):
         iy[d] = (py + b[1] * inv_depths[d]) * inv_w * sy
 
 
+@numba.njit(inline="always")
+def _bilinear(ix, iy, width, height, wts):
+    """The four bilinear corners of (ix, iy) (inside ``-1 < ix < W``, ``-1 < iy < H``): writes their weights into
+    wts (NW, NE, SW, SE; 0 for a corner outside the image, i.e. zero padding) and returns clamped, valid corner
+    indices ``(x0, x1, y0, y1)``."""
+    fx, fy = math.floor(ix), math.floor(iy)
+    x0, y0 = int(fx), int(fy)
+    tx, ty = ix - fx, iy - fy
+    wts[0] = (1.0 - tx) * (1.0 - ty) if x0 >= 0 and y0 >= 0 else 0.0
+    wts[1] = tx * (1.0 - ty) if x0 + 1 < width and y0 >= 0 else 0.0
+    wts[2] = (1.0 - tx) * ty if x0 >= 0 and y0 + 1 < height else 0.0
+    wts[3] = tx * ty if x0 + 1 < width and y0 + 1 < height else 0.0
+    return max(x0, 0), min(x0 + 1, width - 1), max(y0, 0), min(y0 + 1, height - 1)
+
+
 @numba.njit(parallel=True, fastmath=True, cache=True)
 def cost_forward(ref, srcs, A, b, inv_depths, scale_xy, out):
     """ref (B, H, W, C); srcs (M, B, H, W, C); A (M, B, 3, 3), b (M, B, 3) float64; inv_depths (D,) float64
@@ -69,16 +84,7 @@ def cost_forward(ref, srcs, A, b, inv_depths, scale_xy, out):
                 for d in range(n_planes):
                     if not (ix[d] > -1.0 and ix[d] < width and iy[d] > -1.0 and iy[d] < height):
                         continue  # also NaN
-                    fx, fy = math.floor(ix[d]), math.floor(iy[d])
-                    x0, y0 = int(fx), int(fy)
-                    tx, ty = ix[d] - fx, iy[d] - fy
-                    # corners outside the image get weight 0 (zero padding) and a clamped, valid index
-                    wts[0] = (1.0 - tx) * (1.0 - ty) if x0 >= 0 and y0 >= 0 else 0.0
-                    wts[1] = tx * (1.0 - ty) if x0 + 1 < width and y0 >= 0 else 0.0
-                    wts[2] = (1.0 - tx) * ty if x0 >= 0 and y0 + 1 < height else 0.0
-                    wts[3] = tx * ty if x0 + 1 < width and y0 + 1 < height else 0.0
-                    xa, xb = max(x0, 0), min(x0 + 1, width - 1)
-                    ya, yb = max(y0, 0), min(y0 + 1, height - 1)
+                    xa, xb, ya, yb = _bilinear(ix[d], iy[d], width, height, wts)
                     s00, s01, s10, s11 = src[ya, xa], src[ya, xb], src[yb, xa], src[yb, xb]
                     w00, w01, w10, w11 = wts[0], wts[1], wts[2], wts[3]
                     dot = zero
@@ -101,6 +107,7 @@ def cost_backward(grad, ref, srcs, A, b, inv_depths, scale_xy, grad_ref, grad_sr
     n_chunks = grad_src_chunks.shape[0]
     for chunk in numba.prange(n_chunks):
         cast = np.empty(1, ref.dtype)  # tap weights in the feature dtype
+        wts = np.empty(4)
         ix = np.empty(n_planes)
         iy = np.empty(n_planes)
         for row in range(chunk * n_rows // n_chunks, (chunk + 1) * n_rows // n_chunks):
@@ -121,15 +128,13 @@ def cost_backward(grad, ref, srcs, A, b, inv_depths, scale_xy, grad_ref, grad_sr
                             continue
                         if not (ix[d] > -1.0 and ix[d] < width and iy[d] > -1.0 and iy[d] < height):
                             continue
-                        fx, fy = math.floor(ix[d]), math.floor(iy[d])
-                        x0, y0 = int(fx), int(fy)
-                        tx, ty = ix[d] - fx, iy[d] - fy
+                        xa, xb, ya, yb = _bilinear(ix[d], iy[d], width, height, wts)
                         for k in range(4):
-                            xk = x0 + (k & 1)
-                            yk = y0 + (k >> 1)
-                            if xk < 0 or xk >= width or yk < 0 or yk >= height:
+                            if wts[k] == 0.0:
                                 continue
-                            cast[0] = g * (tx if k & 1 else 1.0 - tx) * (ty if k >> 1 else 1.0 - ty)
+                            xk = xb if k & 1 else xa
+                            yk = yb if k >> 1 else ya
+                            cast[0] = g * wts[k]
                             gw = cast[0]
                             s = src[yk, xk]
                             gs = gsrc[yk, xk]

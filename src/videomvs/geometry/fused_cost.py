@@ -20,7 +20,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from videomvs.geometry._checks import check_same, check_shape
+from videomvs.geometry._checks import check_frame_count, check_same, check_shape
 
 
 @lru_cache(maxsize=1)
@@ -114,11 +114,7 @@ def fused_cost_volume(
     Returns:
         (B, D, H, W) in the features' dtype, channels-last strides.
     """
-    if len(src_features) == 0 or len(src_features) != len(world_T_srcs):
-        raise ValueError(
-            f"need ≥ 1 measurement frame and one pose per frame, got {len(src_features)} features and "
-            f"{len(world_T_srcs)} poses"
-        )
+    check_frame_count(src_features, world_T_srcs)
     check_shape(ref_features_bchw, "ref_features_bchw", ["B", "C", "H", "W"])
     batch, _, height, width = ref_features_bchw.shape
     for j, (features, pose) in enumerate(zip(src_features, world_T_srcs)):

@@ -12,7 +12,7 @@ from typing import Literal, Sequence
 import torch
 import torch.nn.functional as F
 
-from videomvs.geometry._checks import check_same, check_shape
+from videomvs.geometry._checks import check_frame_count, check_same, check_shape
 from videomvs.geometry.camera import (
     backproject_depth,
     normalize_pixel_coordinates,
@@ -161,11 +161,7 @@ def cost_volume(
     Returns:
         (B, D, H, W) fused cost volume (the fused method returns channels-last strides).
     """
-    if len(src_features) == 0 or len(src_features) != len(world_T_srcs):
-        raise ValueError(
-            f"need ≥ 1 measurement frame and one pose per frame, got {len(src_features)} features and "
-            f"{len(world_T_srcs)} poses"
-        )
+    check_frame_count(src_features, world_T_srcs)
     if method not in ("auto", "fused", "reference"):
         raise ValueError(f"method must be 'auto', 'fused' or 'reference', got {method!r}")
     if method == "auto":
