@@ -148,3 +148,28 @@ def test_fused_convolutions_equal_the_plain_modules():
         assert got.is_contiguous(memory_format=torch.channels_last) and got.dtype == torch.bfloat16
         assert float((got.float() - expected.float()).abs().max()) <= 0.02 * float(expected.abs().max())
         assert torch.equal(got, again)
+
+
+def test_float32_head_tap_form_equals_the_convolution():
+    from videomvs.models.blocks import depth_head
+    from videomvs.models.inference import _Float32Head
+
+    torch.manual_seed(0)
+    head = depth_head(8).eval()
+    x = torch.randn(2, 8, 9, 11).to(torch.bfloat16).contiguous(memory_format=torch.channels_last)
+    expected = head(x.float())
+    wrapped = _Float32Head(head)
+    assert wrapped.tap_form
+    got = wrapped(x)
+    assert got.dtype == torch.float32 and torch.allclose(got, expected, rtol=0, atol=1e-6)
+
+
+def test_cat_channels_equals_torch_cat():
+    from videomvs.models.blocks import cat_channels
+
+    parts = [torch.randn(2, c, 5, 7) for c in (3, 1, 4)]
+    expected = torch.cat(parts, dim=1)
+    assert torch.equal(cat_channels(parts), expected)
+    last = [p.contiguous(memory_format=torch.channels_last) for p in parts]
+    got = cat_channels(last)
+    assert torch.equal(got, expected) and got.is_contiguous(memory_format=torch.channels_last)

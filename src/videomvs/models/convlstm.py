@@ -33,6 +33,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from videomvs.models.blocks import cat_channels
+
 LSTMVariant = Literal[1, 2, 3, 4, 5]
 CellKind = Literal["lstm", "gru"]
 
@@ -88,7 +90,7 @@ def _gate_conv(conv: nn.Conv2d, x: torch.Tensor, hidden: torch.Tensor) -> torch.
     the state's dtype, so that the gates, layer norms and states stay in the state's precision."""
     weight = conv.weight
     channels_last = weight.is_contiguous(memory_format=torch.channels_last) and not weight.is_contiguous()
-    inputs = torch.cat([x.to(hidden.dtype), hidden], dim=1).to(weight.dtype)
+    inputs = cat_channels([x.to(hidden.dtype), hidden]).to(weight.dtype)
     if channels_last:  # the weight's layout, else oneDNN reorders the (large) weight on every call
         inputs = inputs.contiguous(memory_format=torch.channels_last)
     return conv(inputs).to(hidden.dtype)

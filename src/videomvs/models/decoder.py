@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from videomvs.models.blocks import conv_bn_relu, depth_head, upsample2x
+from videomvs.models.blocks import cat_channels, conv_bn_relu, depth_head, upsample2x
 
 
 @dataclass
@@ -41,7 +41,7 @@ class DecoderBlock(nn.Module):
     def forward(self, x: torch.Tensor, skip: torch.Tensor, sigmoid_depth: torch.Tensor | None) -> torch.Tensor:
         x = self.up_conv(upsample2x(x))
         parts = [x, skip] if sigmoid_depth is None else [x, skip, upsample2x(sigmoid_depth).to(x.dtype)]
-        return self.conv2(self.conv1(torch.cat(parts, dim=1)))
+        return self.conv2(self.conv1(cat_channels(parts)))
 
 
 class CostVolumeDecoder(nn.Module):
@@ -82,7 +82,7 @@ class CostVolumeDecoder(nn.Module):
         x4 = self.block4(x3, skip0, s4)
         s2 = self.head_half(x4)
         up = [upsample2x(x4), upsample2x(s2).to(x4.dtype), image_b3hw.to(x4.dtype)]
-        refined = self.refine(torch.cat(up, dim=1))
+        refined = self.refine(cat_channels(up))
         s1 = self.head_full(refined)
         sigmoids = [s16, s8, s4, s2, s1]
         inverse = [self.inverse_depth_multiplier * s + self.inverse_depth_base for s in sigmoids]

@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from videomvs.models.blocks import conv_bn_relu
+from videomvs.models.blocks import cat_channels, conv_bn_relu
 
 
 class EncoderBlock(nn.Module):
@@ -50,12 +50,12 @@ class CostVolumeEncoder(nn.Module):
         """Args: features (half, quarter, one_eight, one_sixteen) of the reference image; cost volume at 1/2.
         Returns: (skips at 1/2, 1/4, 1/8, 1/16; bottleneck (B, 16h, H/32, W/32))."""
         half, quarter, one_eight, one_sixteen = features
-        skip0 = self.aggregator0(torch.cat([half, cost_volume_bdhw], dim=1))
+        skip0 = self.aggregator0(cat_channels([half, cost_volume_bdhw]))
         out0 = self.block0(skip0)
-        skip1 = self.aggregator1(torch.cat([quarter, out0], dim=1))
+        skip1 = self.aggregator1(cat_channels([quarter, out0]))
         out1 = self.block1(skip1)
-        skip2 = self.aggregator2(torch.cat([one_eight, out1], dim=1))
+        skip2 = self.aggregator2(cat_channels([one_eight, out1]))
         out2 = self.block2(skip2)
-        skip3 = self.aggregator3(torch.cat([one_sixteen, out2], dim=1))
+        skip3 = self.aggregator3(cat_channels([one_sixteen, out2]))
         bottleneck = self.block3(skip3)
         return [skip0, skip1, skip2, skip3], bottleneck

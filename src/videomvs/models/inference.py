@@ -53,14 +53,37 @@ def bf16_supported() -> bool:
 
 
 class _Float32Head(nn.Module):
-    """A depth head (convolution + sigmoid) kept in float32 inside a reduced-precision network."""
+    """A depth head (3×3 convolution to one channel + sigmoid) kept in float32 inside a reduced-precision network.
+
+    The convolution is computed exactly as a per-pixel matrix product with the nine taps' weights followed by a
+    shifted sum of the nine tap maps (zero padding): oneDNN is slow for a one-channel float32 output (measured
+    3.9 ms at 320×256 against 1.2 ms for the tap form)."""
 
     def __init__(self, head: nn.Module) -> None:
         super().__init__()
         self.head = head.float()
+        conv = self.head[0]
+        self.tap_form = (isinstance(conv, nn.Conv2d) and conv.out_channels == 1 and conv.kernel_size == (3, 3)
+                         and conv.padding == (1, 1) and conv.stride == (1, 1) and conv.dilation == (1, 1)
+                         and conv.groups == 1)
+        if self.tap_form:  # (C, 9): column ky·3 + kx holds weight[0, :, ky, kx]
+            self.register_buffer("taps", conv.weight.detach()[0].permute(1, 2, 0).reshape(9, -1).t().contiguous(),
+                                 persistent=False)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.head(x.float())
+        if not self.tap_form:
+            return self.head(x.float())
+        conv = self.head[0]
+        height, width = x.shape[-2:]
+        taps = torch.matmul(x.permute(0, 2, 3, 1).float(), self.taps)  # (B, H, W, 9)
+        taps = torch.nn.functional.pad(taps.permute(0, 3, 1, 2), (1, 1, 1, 1))
+        out = taps[:, 0:1, 0:height, 0:width].clone()
+        for t in range(1, 9):
+            ky, kx = divmod(t, 3)
+            out += taps[:, t:t + 1, ky:ky + height, kx:kx + width]
+        if conv.bias is not None:
+            out += conv.bias.view(1, 1, 1, 1)
+        return self.head[1:](out)
 
 
 class FusedConv2d(nn.Module):
