@@ -5,6 +5,8 @@ from __future__ import annotations
 import os
 import sys
 
+import torch  # noqa: F401  (loaded, as in any test process; never re-imported below)
+
 from videomvs import _openmp
 
 
@@ -22,9 +24,10 @@ def test_environment_and_loaded_torch_win(monkeypatch):
     monkeypatch.setenv("OMP_WAIT_POLICY", "ACTIVE")
     monkeypatch.delitem(sys.modules, "torch", raising=False)
     assert _openmp.choose_wait_policy() is None and os.environ["OMP_WAIT_POLICY"] == "ACTIVE"
-    monkeypatch.delenv("OMP_WAIT_POLICY")
-    import torch  # noqa: F401  (loaded: its OpenMP runtime has read the environment already)
-
+    monkeypatch.undo()  # torch back in sys.modules: its OpenMP runtime has read the environment already
+    monkeypatch.setattr(_openmp, "cores_busy", lambda interval=0.05: 0.9)
+    monkeypatch.delenv("OMP_WAIT_POLICY", raising=False)
+    assert "torch" in sys.modules
     assert _openmp.choose_wait_policy() is None and "OMP_WAIT_POLICY" not in os.environ
 
 
