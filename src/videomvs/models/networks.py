@@ -222,7 +222,7 @@ class PairNet(nn.Module):
             state: previous :class:`FusionState` (fusion network; ignored by the pair network).
             depth_hypothesis: fusion only, see :meth:`FusionNet.fuse`.
             flip: mirror the features, cost volume and image horizontally before the encoder (pair training
-                augmentation; the prediction is then mirrored).
+                augmentation): the returned depth is then that of the mirrored view.
             hooks: precision contexts and stage timer.
         Returns:
             :class:`NetworkOutput`; ``extras`` holds ``cost_volume`` (unflipped) and ``bottleneck``.
