@@ -346,3 +346,17 @@ def test_bad_input_is_reported_before_writing(suite, tmp_path, capsys, scene_fac
     status, _, err = _run([suite["root"], "--weights", tmp_path / "none.safetensors", "--out", out, *COMMON], capsys)
     assert status == 2 and "none.safetensors" in err
     assert not out.exists()
+
+
+def test_bfloat16_predictions_get_their_own_cache_and_close_tables(suite, main_run, capsys, tmp_path):
+    import shutil
+
+    out = shutil.copytree(main_run, tmp_path / "out-bf16")
+    args = [suite["root"], "--weights", suite["fusion"], "--out", out, "--datasets", "synthetic",
+            "--keyframes", "every-10", *COMMON]
+    reference = {r["scene"]: r for r in _read_csv(out / "every-10-nmeas2" / "scenes.csv")}
+    status, stdout, _ = _run([*args, "--dtype", "bfloat16"], capsys)
+    assert status == 0 and "2 scene run(s) predicted, 0 read from the cache" in stdout  # a new cache key
+    for row in _read_csv(out / "every-10-nmeas2" / "scenes.csv"):
+        if row["scene"] in ("s1", "s2"):
+            assert float(row["abs_rel"]) == pytest.approx(float(reference[row["scene"]]["abs_rel"]), rel=0.05)
