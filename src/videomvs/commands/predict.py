@@ -40,9 +40,9 @@ class PredictConfig:
     device: Literal["cpu", "cuda"] = "cpu"
     """Where the networks run."""
     dtype: Literal["float32", "float64", "bfloat16"] = "float32"
-    """Network precision (images are preprocessed in float32, as the official). ``float32`` and ``float64`` run
-    networks and geometry in that precision; ``bfloat16`` runs the convolutions in bfloat16 channels-last (several
-    times faster on CPUs with AMX/AVX512-BF16) and the geometry and recurrent state in float32."""
+    """Network precision (images are preprocessed in float32, as the official). float32 and float64 run networks
+    and geometry in that precision; bfloat16 runs the convolutions in bfloat16 channels-last (several times faster
+    on CPUs with AMX/AVX512-BF16) and the geometry and recurrent state in float32."""
     size: str | None = None
     """Network input WIDTHxHEIGHT (multiples of 32). Default: the input size stored in the weights' provenance
     (``input_size``, e.g. the small bundled models' 160x128), else 320x256 (the paper's)."""
