@@ -97,8 +97,8 @@ def cost_forward(ref, srcs, A, b, inv_depths, scale_xy, out):
 
 @numba.njit(parallel=True, fastmath=True, cache=True)
 def cost_backward(grad, ref, srcs, A, b, inv_depths, scale_xy, grad_ref, grad_src_chunks):
-    """grad (B, H, W, D); writes grad_ref (B, H, W, C) and grad_src_chunks (N_CHUNKS, M, B, H, W, C) (zeroed by the
-    caller); the source gradient is ``grad_src_chunks.sum(0)``."""
+    """grad (B, H, W, D); writes grad_ref (B, H, W, C) and grad_src_chunks (N_CHUNKS, M, B, H, W, C) (each chunk
+    zeroes its own buffer); the source gradient is ``grad_src_chunks.sum(0)``."""
     n_frames, batch, height, width, channels = srcs.shape
     n_planes = inv_depths.shape[0]
     norm = 1.0 / (channels * n_frames)
@@ -106,6 +106,7 @@ def cost_backward(grad, ref, srcs, A, b, inv_depths, scale_xy, grad_ref, grad_sr
     n_rows = batch * height
     n_chunks = grad_src_chunks.shape[0]
     for chunk in numba.prange(n_chunks):
+        grad_src_chunks[chunk] = 0.0
         cast = np.empty(1, ref.dtype)  # tap weights in the feature dtype
         wts = np.empty(4)
         ix = np.empty(n_planes)
@@ -138,8 +139,9 @@ def cost_backward(grad, ref, srcs, A, b, inv_depths, scale_xy, grad_ref, grad_sr
                             gw = cast[0]
                             s = src[yk, xk]
                             gs = gsrc[yk, xk]
-                            for c in range(channels):
+                            for c in range(channels):  # two simple loops vectorise where one does not
                                 gr[c] += gw * s[c]
+                            for c in range(channels):
                                 gs[c] += gw * r[c]
 
 

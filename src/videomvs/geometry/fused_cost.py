@@ -87,7 +87,7 @@ class _FusedCost(torch.autograd.Function):
         ref, srcs = ref_bhwc.numpy(), srcs_mbhwc.numpy()
         grad = grad_bhwd.to(ref_bhwc.dtype).contiguous().numpy()
         grad_ref = torch.empty_like(ref_bhwc)
-        chunks = srcs_mbhwc.new_zeros((kernels.N_CHUNKS, *srcs.shape))
+        chunks = srcs_mbhwc.new_empty((kernels.N_CHUNKS, *srcs.shape))  # zeroed inside the kernel
         kernels.cost_backward(grad, ref, srcs, A, b, depths, scale, grad_ref.numpy(), chunks.numpy())
         return grad_ref, chunks.sum(0), None, None, None, None
 

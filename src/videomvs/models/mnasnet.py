@@ -24,6 +24,22 @@ from torch import nn
 BN_MOMENTUM = 1 - 0.9997
 
 
+class DepthwiseConv2d(nn.Conv2d):
+    """A depthwise ``Conv2d`` that runs in float32 under CPU autocast.
+
+    oneDNN's bfloat16 depthwise convolution is slower than float32 on the CPUs measured here, backward above all
+    (a 5×5 depthwise layer of 1152 channels at 4×4, batch 16, forward + backward: 7.2 ms float32 channels-last,
+    22.7 ms bfloat16), while the 1×1 convolutions around it gain from bfloat16. Same parameters and state-dict keys
+    as ``nn.Conv2d``; outside CPU autocast it is exactly ``nn.Conv2d``.
+    """
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if x.device.type == "cpu" and torch.is_autocast_enabled("cpu"):
+            with torch.autocast("cpu", enabled=False):
+                return super().forward(x.float())
+        return super().forward(x)
+
+
 class InvertedResidual(nn.Module):
     """MobileNetV2 inverted residual: 1×1 expand → k×k depthwise (stride) → 1×1 project, skip when shapes match."""
 
@@ -38,7 +54,7 @@ class InvertedResidual(nn.Module):
             nn.Conv2d(in_ch, mid, 1, bias=False),
             nn.BatchNorm2d(mid, momentum=bn_momentum),
             nn.ReLU(inplace=True),
-            nn.Conv2d(mid, mid, kernel_size, padding=kernel_size // 2, stride=stride, groups=mid, bias=False),
+            DepthwiseConv2d(mid, mid, kernel_size, padding=kernel_size // 2, stride=stride, groups=mid, bias=False),
             nn.BatchNorm2d(mid, momentum=bn_momentum),
             nn.ReLU(inplace=True),
             nn.Conv2d(mid, out_ch, 1, bias=False),
@@ -68,7 +84,7 @@ class MnasNetFeatures(nn.Module):
             nn.Conv2d(3, 32, 3, padding=1, stride=2, bias=False),
             nn.BatchNorm2d(32, momentum=m),
             nn.ReLU(inplace=True),
-            nn.Conv2d(32, 32, 3, padding=1, stride=1, groups=32, bias=False),
+            DepthwiseConv2d(32, 32, 3, padding=1, stride=1, groups=32, bias=False),
             nn.BatchNorm2d(32, momentum=m),
             nn.ReLU(inplace=True),
             nn.Conv2d(32, 16, 1, bias=False),
