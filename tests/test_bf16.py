@@ -12,7 +12,7 @@ import torch
 
 from _conformance import HOLOLENS, VIDEOMVS, build_official_weights
 from videomvs.models import build_network
-from videomvs.models.inference import fold_batchnorms, for_inference, geometry_dtype, torch_dtype
+from videomvs.models.inference import fold_batchnorms, for_inference, full_dtype, torch_dtype
 from videomvs.online import OnlineDepthPredictor
 from videomvs.weights import bundled_weights, load_weights
 
@@ -29,7 +29,7 @@ def _randomise_batchnorms(model: torch.nn.Module) -> None:
 
 def test_dtype_names():
     assert torch_dtype("bfloat16") is torch.bfloat16 and torch_dtype("float64") is torch.float64
-    assert geometry_dtype(torch.bfloat16) is torch.float32 and geometry_dtype(torch.float64) is torch.float64
+    assert full_dtype(torch.bfloat16) is torch.float32 and full_dtype(torch.float64) is torch.float64
     with pytest.raises(ValueError, match="unknown dtype"):
         torch_dtype("int8")
 

@@ -21,7 +21,7 @@ from videomvs.data.preprocess import Preprocessor, image_to_tensor
 from videomvs.errors import SceneError
 from videomvs.keyframes import TRACKING_LOST_LINE, KeyframeBuffer, KeyframeEvent
 from videomvs.models import FusionNet, FusionState, NetworkOutput, PairNet
-from videomvs.models.inference import REDUCED, for_inference, geometry_dtype
+from videomvs.models.inference import REDUCED, for_inference, full_dtype
 from videomvs.models.networks import StepHooks
 
 
@@ -108,7 +108,7 @@ class OnlineDepthPredictor:
         self.is_fusion = isinstance(model, FusionNet)
         self.device = torch.device(device)
         self.dtype = dtype
-        self.geometry_dtype = geometry_dtype(dtype)
+        self.geometry_dtype = full_dtype(dtype)
         self.memory_format = torch.channels_last if dtype in REDUCED else torch.contiguous_format
         self.preprocessor = Preprocessor(K_33, tuple(image_size), tuple(network_size), crop=crop)
         self.K_b33 = torch.from_numpy(self.preprocessor.K_33).to(self.device, self.geometry_dtype)[None]

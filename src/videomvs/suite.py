@@ -444,11 +444,8 @@ def plan_scene(root: Path, ref: SceneRef, setting: Setting, options: SuiteOption
 
 def predict_plan(model, plan: ScenePlan, options: SuiteOptions) -> ScenePredictions:
     """Run the online predictor over a planned scene (a fresh predictor: no state carries across scenes)."""
-    import torch
-
-    from videomvs.online import OnlineDepthPredictor, predict_scene
-
     from videomvs.models.inference import torch_dtype
+    from videomvs.online import OnlineDepthPredictor, predict_scene
 
     scene = plan.scene
     dtype = torch_dtype(options.dtype)
@@ -759,12 +756,10 @@ def run_suite(
             preds = None if options.recompute else load_cached(path, key)
             if preds is None:
                 if model is None:
-                    import torch
-
-                    from videomvs.models.inference import load_dtype, torch_dtype
+                    from videomvs.models.inference import full_dtype, torch_dtype
                     from videomvs.weights import load_weights
 
-                    dtype = load_dtype(torch_dtype(options.dtype))
+                    dtype = full_dtype(torch_dtype(options.dtype))
                     model = load_weights(weights_path, network=network, device=options.device, dtype=dtype)
                 bar.set_postfix_str(f"{setting.label} {ref.label}")
                 preds = predict_plan(model, plan, options)

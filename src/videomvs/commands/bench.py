@@ -70,7 +70,7 @@ def run(cfg: BenchConfig) -> int:
 
     from videomvs.commands.predict import parse_size
     from videomvs.models import build_network
-    from videomvs.models.inference import load_dtype, torch_dtype
+    from videomvs.models.inference import full_dtype, torch_dtype
     from videomvs.online import OnlineDepthPredictor, StageTimes
     from videomvs.weights import load_weights
 
@@ -83,8 +83,9 @@ def run(cfg: BenchConfig) -> int:
     width, height = parse_size(cfg.size)
     names = [cfg.dtype] if cfg.dtype is not None else (["float32"] if cfg.json else ["float32", "bfloat16"])
     if cfg.weights is not None:
+        # float32 for float32/bfloat16 (bf16 is prepared from float32 weights), float64 for --dtype float64
         base = load_weights(cfg.weights, network=cfg.network, device=cfg.device,
-                            dtype=load_dtype(torch_dtype(names[0])) if len(names) == 1 else torch.float32)
+                            dtype=full_dtype(torch_dtype(names[0])))
     else:
         torch.manual_seed(0)
         base = build_network(cfg.network).to(cfg.device).eval()

@@ -116,7 +116,7 @@ def run(cfg: PredictConfig) -> int:
     import torch
 
     from videomvs.data.scene import load_scene
-    from videomvs.models.inference import load_dtype, torch_dtype
+    from videomvs.models.inference import full_dtype, torch_dtype
     from videomvs.online import OnlineDepthPredictor, parse_index_lines
     from videomvs.weights import load_weights
 
@@ -144,7 +144,7 @@ def run(cfg: PredictConfig) -> int:
 
     # 2. model
     dtype = torch_dtype(cfg.dtype)
-    model = load_weights(weights_path, device=cfg.device, dtype=load_dtype(dtype))
+    model = load_weights(weights_path, device=cfg.device, dtype=full_dtype(dtype))
     print(f"weights: {describe_weights(weights_path, meta)}")
     predictor = OnlineDepthPredictor(
         model, scene.K, scene.image_size, network_size=size, n_measurement=cfg.measurement_frames, crop=cfg.crop,

@@ -15,7 +15,6 @@ gradients are deterministic.
 from __future__ import annotations
 
 import math
-
 import os
 
 import numba
@@ -28,7 +27,6 @@ if "NUMBA_THREADING_LAYER" not in os.environ:
 
 N_CHUNKS = 4
 """Private scatter buffers of the backward pass (deterministic for any number of threads)."""
-
 
 
 @numba.njit(inline="always")
@@ -45,9 +43,11 @@ def _positions(A, b, inv_depths, x, y, sx, sy, ix, iy):
 
 @numba.njit(inline="always")
 def _bilinear(ix, iy, width, height, wts):
-    """The four bilinear corners of (ix, iy) (inside ``-1 < ix < W``, ``-1 < iy < H``): writes their weights into
-    wts (NW, NE, SW, SE; 0 for a corner outside the image, i.e. zero padding) and returns clamped, valid corner
-    indices ``(x0, x1, y0, y1)``."""
+    """The four bilinear corners of (ix, iy): False when no corner is inside the image (``ix ≤ −1``, ``ix ≥ W``, …,
+    or NaN), else True, with their weights in wts (NW, NE, SW, SE; 0 for a corner outside the image, i.e. zero
+    padding) and clamped, valid corner indices ``(x0, x1, y0, y1)``."""
+    if not (ix > -1.0 and ix < width and iy > -1.0 and iy < height):
+        return False, 0, 0, 0, 0
     fx, fy = math.floor(ix), math.floor(iy)
     x0, y0 = int(fx), int(fy)
     tx, ty = ix - fx, iy - fy
@@ -55,7 +55,7 @@ def _bilinear(ix, iy, width, height, wts):
     wts[1] = tx * (1.0 - ty) if x0 + 1 < width and y0 >= 0 else 0.0
     wts[2] = (1.0 - tx) * ty if x0 >= 0 and y0 + 1 < height else 0.0
     wts[3] = tx * ty if x0 + 1 < width and y0 + 1 < height else 0.0
-    return max(x0, 0), min(x0 + 1, width - 1), max(y0, 0), min(y0 + 1, height - 1)
+    return True, max(x0, 0), min(x0 + 1, width - 1), max(y0, 0), min(y0 + 1, height - 1)
 
 
 @numba.njit(parallel=True, fastmath=True, cache=True)
@@ -82,9 +82,9 @@ def cost_forward(ref, srcs, A, b, inv_depths, scale_xy, out):
                 src = srcs[m, bi]
                 _positions(A[m, bi], b[m, bi], inv_depths, x, y, sx, sy, ix, iy)
                 for d in range(n_planes):
-                    if not (ix[d] > -1.0 and ix[d] < width and iy[d] > -1.0 and iy[d] < height):
-                        continue  # also NaN
-                    xa, xb, ya, yb = _bilinear(ix[d], iy[d], width, height, wts)
+                    inside, xa, xb, ya, yb = _bilinear(ix[d], iy[d], width, height, wts)
+                    if not inside:
+                        continue
                     s00, s01, s10, s11 = src[ya, xa], src[ya, xb], src[yb, xa], src[yb, xb]
                     w00, w01, w10, w11 = wts[0], wts[1], wts[2], wts[3]
                     dot = zero
@@ -127,9 +127,9 @@ def cost_backward(grad, ref, srcs, A, b, inv_depths, scale_xy, grad_ref, grad_sr
                         g = grad[bi, y, x, d] * norm
                         if g == 0.0:
                             continue
-                        if not (ix[d] > -1.0 and ix[d] < width and iy[d] > -1.0 and iy[d] < height):
+                        inside, xa, xb, ya, yb = _bilinear(ix[d], iy[d], width, height, wts)
+                        if not inside:
                             continue
-                        xa, xb, ya, yb = _bilinear(ix[d], iy[d], width, height, wts)
                         for k in range(4):
                             if wts[k] == 0.0:
                                 continue

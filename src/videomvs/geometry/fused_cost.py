@@ -30,8 +30,9 @@ def _kernels():
     return _cost_kernels
 
 
+@lru_cache(maxsize=1)
 def fused_available() -> bool:
-    """True when the Numba kernels import (``numba`` installed)."""
+    """True when the Numba kernels import (``numba`` installed); asked once per process."""
     try:
         _kernels()
     except ImportError:

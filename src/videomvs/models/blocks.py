@@ -26,11 +26,16 @@ def upsample2x(x: torch.Tensor) -> torch.Tensor:
     return F.interpolate(x, scale_factor=2, mode="bilinear", align_corners=True)
 
 
+def is_channels_last(t: torch.Tensor) -> bool:
+    """True when ``t`` is laid out channels-last and not also plain contiguous (C = 1 or 1×1 maps are both)."""
+    return t.is_contiguous(memory_format=torch.channels_last) and not t.is_contiguous()
+
+
 def cat_channels(tensors: list[torch.Tensor]) -> torch.Tensor:
     """``torch.cat(tensors, dim=1)`` of (B, C_i, H, W) maps; channels-last inputs are concatenated as NHWC along the
     last dimension (same values, measured 0.7 ms instead of 3.1 ms for a 32 + 1 + 3-channel bfloat16 map at
     320×256, where torch's channel-dimension cat takes a slow strided path)."""
-    cl = torch.channels_last
-    if any(not t.is_contiguous() for t in tensors) and all(t.is_contiguous(memory_format=cl) for t in tensors):
+    if any(is_channels_last(t) for t in tensors) and all(t.is_contiguous(memory_format=torch.channels_last)
+                                                           for t in tensors):
         return torch.cat([t.permute(0, 2, 3, 1) for t in tensors], dim=-1).permute(0, 3, 1, 2)
     return torch.cat(tensors, dim=1)

@@ -33,7 +33,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from videomvs.models.blocks import cat_channels
+from videomvs.models.blocks import cat_channels, is_channels_last
 
 LSTMVariant = Literal[1, 2, 3, 4, 5]
 CellKind = Literal["lstm", "gru"]
@@ -89,9 +89,8 @@ def _gate_conv(conv: nn.Conv2d, x: torch.Tensor, hidden: torch.Tensor) -> torch.
     """``conv([x, hidden])`` run in the convolution's weight dtype (bfloat16 in a bfloat16 network) and returned in
     the state's dtype, so that the gates, layer norms and states stay in the state's precision."""
     weight = conv.weight
-    channels_last = weight.is_contiguous(memory_format=torch.channels_last) and not weight.is_contiguous()
     inputs = cat_channels([x.to(hidden.dtype), hidden]).to(weight.dtype)
-    if channels_last:  # the weight's layout, else oneDNN reorders the (large) weight on every call
+    if is_channels_last(weight):  # the weight's layout, else oneDNN reorders the (large) weight on every call
         inputs = inputs.contiguous(memory_format=torch.channels_last)
     return conv(inputs).to(hidden.dtype)
 

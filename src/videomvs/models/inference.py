@@ -32,14 +32,10 @@ def torch_dtype(name: str) -> torch.dtype:
         raise ValueError(f"unknown dtype {name!r} (expected one of {', '.join(DTYPES)})") from None
 
 
-def geometry_dtype(dtype: torch.dtype) -> torch.dtype:
-    """Dtype of poses, intrinsics and the recurrent state for a network running in ``dtype``."""
-    return torch.float32 if dtype in REDUCED else dtype
-
-
-def load_dtype(dtype: torch.dtype) -> torch.dtype:
-    """Dtype to load weights in before :func:`for_inference` (float32 for reduced precisions: BatchNorm folding
-    needs the full-precision statistics)."""
+def full_dtype(dtype: torch.dtype) -> torch.dtype:
+    """The full precision that goes with a network running in ``dtype``: float32 for bfloat16/float16, else
+    ``dtype`` itself. Poses, intrinsics and the recurrent state use it, and weights are loaded in it before
+    :func:`for_inference` (BatchNorm folding needs the full-precision statistics)."""
     return torch.float32 if dtype in REDUCED else dtype
 
 
@@ -198,5 +194,4 @@ def for_inference(model: nn.Module, dtype: torch.dtype) -> nn.Module:
         fuse_convolutions(prepared)
     for name, head in heads.items():
         setattr(decoder, name, _Float32Head(head.to(memory_format=torch.channels_last)))
-    prepared.inference_dtype = dtype  # type: ignore[attr-defined]
     return prepared.eval()

@@ -23,6 +23,7 @@ from torch import nn
 
 from videomvs import geometry
 from videomvs.models import FusionState, PairNet
+from videomvs.models.blocks import is_channels_last
 from videomvs.models.networks import StepHooks
 from videomvs.train.loss import cost_volume_matching_loss, inverse_depth_l1, multiscale_inverse_depth_loss
 
@@ -68,7 +69,7 @@ class _Objective(nn.Module):
         A model in ``channels_last`` (CPU bfloat16 training) gets its images in that layout too."""
         b, length = images_bl3hw.shape[:2]
         flat = images_bl3hw.flatten(0, 1)
-        if is_channels_last(self.model):
+        if model_is_channels_last(self.model):
             flat = flat.contiguous(memory_format=torch.channels_last)
         with self.autocast(images_bl3hw):
             levels = self.model.features(flat)
@@ -76,11 +77,10 @@ class _Objective(nn.Module):
         return [tuple(lv[:, i] for lv in levels) for i in range(length)]
 
 
-def is_channels_last(model: nn.Module) -> bool:
+def model_is_channels_last(model: nn.Module) -> bool:
     """True when the model's first convolution weight is in ``channels_last`` layout."""
     conv = next((m for m in model.modules() if isinstance(m, nn.Conv2d)), None)
-    return conv is not None and conv.weight.is_contiguous(memory_format=torch.channels_last) and not (
-        conv.weight.is_contiguous())
+    return conv is not None and is_channels_last(conv.weight)
 
 
 def _check_batch(images: torch.Tensor, depths: torch.Tensor, poses: torch.Tensor, K: torch.Tensor) -> None:
