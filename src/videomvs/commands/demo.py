@@ -30,6 +30,9 @@ class DemoConfig:
     """Output folder."""
     seed: int = 7
     """Seed of the synthetic scene."""
+    world: Literal["auto", "procedural", "rooms"] = "auto"
+    """Synthetic world: auto = the furnished rooms world when its assets (Debian packages) are installed, else the
+    procedural world."""
     frames: int = 150
     """Frames of the synthetic scene (30 fps)."""
     size: str = "320x256"
@@ -56,6 +59,20 @@ class DemoConfig:
     """Show progress bars."""
 
 
+def demo_world(world: str) -> str:
+    """The world the demo uses: ``auto`` → rooms when its assets are installed (else procedural, said once)."""
+    if world != "auto":
+        return world
+    from videomvs.synthetic.assets import AssetsMissing, load_index
+
+    try:
+        load_index()
+    except AssetsMissing as exc:
+        print(f"world: procedural (the rooms world needs its assets: {str(exc).splitlines()[0]})")
+        return "procedural"
+    return "rooms"
+
+
 def ensure_scene(cfg: DemoConfig) -> Path:
     """The cached synthetic scene for ``cfg`` (generated once)."""
     from videomvs.commands.predict import parse_size
@@ -66,10 +83,11 @@ def ensure_scene(cfg: DemoConfig) -> Path:
     except ValueError:
         raise ConfigError(f"--size must look like WIDTHxHEIGHT, got {cfg.size!r}") from None
     parse_size(cfg.size)
-    synth = SyntheticConfig(seed=cfg.seed, n_frames=cfg.frames, width=width, height=height)
+    synth = SyntheticConfig(seed=cfg.seed, world=demo_world(cfg.world), n_frames=cfg.frames, width=width,
+                            height=height)
     key = hashlib.sha256(json.dumps(asdict(synth), sort_keys=True).encode()).hexdigest()[:12]
     cache = cfg.cache_dir or default_cache_dir()
-    scene = cache / f"synthetic-seed{cfg.seed}-{cfg.frames}f-{width}x{height}-{key}"
+    scene = cache / f"synthetic-{synth.world}-seed{cfg.seed}-{cfg.frames}f-{width}x{height}-{key}"
     if (scene / "poses.txt").is_file():
         print(f"scene: {scene} (cached)")
         return scene

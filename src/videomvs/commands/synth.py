@@ -5,6 +5,7 @@ from __future__ import annotations
 import re
 import time
 from dataclasses import dataclass
+from typing import Literal
 from pathlib import Path
 
 from videomvs.errors import ConfigError
@@ -18,12 +19,16 @@ class SynthConfig:
     """Output folder (must not exist unless --overwrite); written as OUT.tmp-* and renamed when complete."""
     seed: int = 0
     """Random seed: the same seed gives identical files."""
+    world: Literal["procedural", "rooms"] = "procedural"
+    """Which world: procedural (analytic shapes, procedural textures) or rooms (furniture models and photo
+    textures from the Debian packages that `make venv` installs)."""
     frames: int = 200
     """Number of frames."""
     size: str = "320x256"
     """Image size as WIDTHxHEIGHT."""
     objects: int | None = None
-    """Number of objects in the room (0-60); default: 10-40 depending on the room size."""
+    """Number of objects in the room (0-60); default: 10-40 depending on the room size (rooms world: furniture
+    pieces, default 6-30)."""
     fps: float = 30.0
     """Frame rate (Hz) that the camera speeds refer to."""
     hfov_deg: float | None = None
@@ -62,14 +67,18 @@ def run(config: SynthConfig) -> int:
     width, height = parse_size(config.size)
     if config.cpu_threads is not None and config.cpu_threads < 1:
         raise ConfigError(f"--cpu-threads must be ≥ 1 (or None), got {config.cpu_threads}")
+    if config.world == "rooms":
+        from videomvs.synthetic.assets import load_index
+
+        load_index()  # fails early, naming the packages, when the assets are missing
     if config.device.startswith("cuda") and not torch.cuda.is_available():
         raise ConfigError(f"--device {config.device}: CUDA is not available in this torch build / machine")
     try:
         torch.device(config.device)
     except RuntimeError as exc:
         raise ConfigError(f"--device {config.device!r} is not a torch device: {exc}") from None
-    synthetic = SyntheticConfig(seed=config.seed, n_frames=config.frames, width=width, height=height,
-                                n_objects=config.objects, fps=config.fps, hfov_deg=config.hfov_deg,
+    synthetic = SyntheticConfig(seed=config.seed, world=config.world, n_frames=config.frames, width=width,
+                                height=height, n_objects=config.objects, fps=config.fps, hfov_deg=config.hfov_deg,
                                 noise_std=config.noise_std, exposure_jitter=config.exposure_jitter,
                                 blur_sigma=config.blur_sigma)
     start = time.perf_counter()

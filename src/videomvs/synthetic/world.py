@@ -1,4 +1,9 @@
-"""The synthetic world: a seeded room + trajectory + camera, rendered frame by frame in memory."""
+"""The synthetic worlds: a seeded room + trajectory + camera, rendered frame by frame in memory.
+
+Two worlds share the camera, the trajectories and the sensor effects: ``procedural`` (analytic primitives with
+procedural textures, :mod:`videomvs.synthetic.scene`; always available) and ``rooms`` (furniture models and photo
+textures from Debian packages as triangle meshes, :mod:`videomvs.synthetic.rooms`, ray-cast with Open3D).
+"""
 
 from __future__ import annotations
 
@@ -12,9 +17,14 @@ import torch.nn.functional as F
 
 from videomvs.errors import ConfigError
 from videomvs.synthetic.intrinsics import sample_intrinsics
+from videomvs.synthetic.meshworld import MeshWorld
 from videomvs.synthetic.render import Renderer, RenderOutput, limit_cpu_threads
 from videomvs.synthetic.scene import GeneratedScene, generate_scene
 from videomvs.synthetic.trajectory import smooth_noise, generate_trajectory
+
+
+#: The synthetic worlds.
+WORLDS = ("procedural", "rooms")
 
 
 @dataclass
@@ -23,6 +33,10 @@ class SyntheticConfig:
 
     seed: int = 0
     """Random seed: it determines the room, objects, textures, lights, trajectory, intrinsics and noise."""
+    world: str = "procedural"
+    """Which world: "procedural" (boxes, spheres, cylinders, panels with procedural textures; always available) or
+    "rooms" (furnished rooms from the Sweet Home 3D furniture models and photo textures; needs the Debian packages
+    that `make venv` installs, see docs/synthetic.md)."""
     n_frames: int = 200
     """Number of frames."""
     width: int = 320
@@ -30,7 +44,8 @@ class SyntheticConfig:
     height: int = 256
     """Image height in pixels."""
     n_objects: int | None = None
-    """Number of objects in the room (0–60); None draws 10–40 depending on the floor area."""
+    """Number of objects in the room (0–60); None draws 10–40 depending on the floor area. In the rooms world:
+    furniture pieces (small objects on tables and shelves come on top); None draws 6–30 by the floor area."""
     fps: float = 30.0
     """Frame rate (Hz) that the trajectory speeds refer to."""
     min_speed: float = 0.1
@@ -46,10 +61,13 @@ class SyntheticConfig:
     blur_sigma: float = 0.0
     """Largest per-frame Gaussian blur sigma in pixels (each frame draws one in [0, blur_sigma]; 0 = sharp)."""
     texture_size: int = 256
-    """Side of each surface texture in texels (power of two)."""
+    """Side of each surface texture in texels (power of two); in the rooms world the longest side of the photo and
+    model textures."""
 
     def validate(self) -> None:
         """Raise :class:`~videomvs.errors.ConfigError` if a value is out of range."""
+        if self.world not in WORLDS:
+            raise ConfigError(f"world must be one of {', '.join(WORLDS)}, got {self.world!r}")
         if self.n_frames < 1:
             raise ConfigError(f"n_frames must be ≥ 1, got {self.n_frames}")
         if self.width < 8 or self.height < 8:
@@ -90,7 +108,9 @@ class SyntheticScene:
         config: the configuration.
         K_33: (3, 3) float64 intrinsics at ``config.width × config.height``.
         world_T_cam: (N, 4, 4) float64 camera-to-world poses.
-        generated: the room geometry, free-space map and points of interest.
+        generated: the room geometry, free-space map and points of interest: a
+            :class:`~videomvs.synthetic.scene.GeneratedScene` (procedural world) or a
+            :class:`~videomvs.synthetic.meshworld.MeshWorld` (rooms world).
     """
 
     def __init__(self, config: SyntheticConfig, *, device: str | torch.device = "cpu",
@@ -98,8 +118,14 @@ class SyntheticScene:
         config.validate()
         self.config = config
         rng = np.random.default_rng(config.seed)
-        self.generated: GeneratedScene = generate_scene(rng, n_objects=config.n_objects,
-                                                        texture_size=config.texture_size)
+        self._device = torch.device(device)
+        if config.world == "rooms":
+            from videomvs.synthetic.rooms import generate_rooms
+
+            self.generated: GeneratedScene | MeshWorld = generate_rooms(
+                rng, n_objects=config.n_objects, max_texture_side=config.texture_size)
+        else:
+            self.generated = generate_scene(rng, n_objects=config.n_objects, texture_size=config.texture_size)
         self.K_33 = sample_intrinsics(rng, config.width, config.height, config.hfov_deg)
         self.world_T_cam = generate_trajectory(rng, self.generated.free_space, self.generated.targets,
                                                config.n_frames, fps=config.fps,
@@ -108,16 +134,25 @@ class SyntheticScene:
         self._log_gain = smooth_noise(rng, n, 1.5 * config.fps, config.exposure_jitter)
         self._blur = rng.uniform(0.0, 1.0, n) * config.blur_sigma
         self._noise_seed = int(rng.integers(2**62))
-        self.renderer = Renderer(self.generated.geometry, self.K_33, config.width, config.height, device=device,
-                                 cpu_threads=cpu_threads)
+        if config.world == "rooms":
+            from videomvs.synthetic.raycast import MeshRenderer
+
+            # ray casting runs on the CPU with every core (Embree and Numba's pool, unlike torch's OpenMP, stay
+            # fast on a busy machine); frames move to ``device`` afterwards
+            self.renderer = MeshRenderer(self.generated, self.K_33, config.width, config.height, cpu_threads=None)
+        else:
+            self.renderer = Renderer(self.generated.geometry, self.K_33, config.width, config.height,
+                                     device=device, cpu_threads=cpu_threads)
+        self.cpu_threads = cpu_threads
+        self._gain = self._auto_exposure() if config.world == "rooms" else 1.0
 
     def __len__(self) -> int:
         return self.config.n_frames
 
     @property
     def device(self) -> torch.device:
-        """Device that frames are rendered on."""
-        return self.renderer.device
+        """Device that frames are returned on (the rooms world ray-casts on the CPU and moves them there)."""
+        return self._device
 
     def _index(self, i: int) -> int:
         if not -len(self) <= i < len(self):
@@ -125,7 +160,8 @@ class SyntheticScene:
         return i % len(self)
 
     def render_raw(self, i: int) -> RenderOutput:
-        """Noise-free render of frame ``i`` (torch tensors on the device; see :class:`RenderOutput`)."""
+        """Noise-free render of frame ``i`` (torch tensors on the renderer's device, the CPU for the rooms world;
+        see :class:`RenderOutput`)."""
         return self.renderer.render(self.world_T_cam[self._index(i)])
 
     def render_torch(self, i: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -134,14 +170,24 @@ class SyntheticScene:
         Returns:
             ``(image_hw3, depth_hw)``: (H, W, 3) uint8 RGB and (H, W) float32 depth in metres.
         """
-        with torch.no_grad(), limit_cpu_threads(self.renderer.cpu_threads, self.device):
+        with torch.no_grad(), limit_cpu_threads(self.cpu_threads, self.device):
             return self._render_torch(self._index(i))
+
+    def _auto_exposure(self) -> float:
+        """One exposure gain for the whole scene (rooms world), as a camera's auto-exposure would settle on:
+        the 95th percentile of brightness over a few frames maps to 0.9 (gain clipped to [0.4, 2.5])."""
+        n = len(self)
+        picks = sorted({0, n // 3, (2 * n) // 3})
+        values = torch.cat([self.renderer.render(self.world_T_cam[i]).image_hw3.reshape(-1) for i in picks])
+        p95 = float(torch.quantile(values[:: max(len(values) // 100_000, 1)].float(), 0.95))
+        return float(np.clip(0.9 / max(p95, 1e-3), 0.4, 2.5))
 
     def _render_torch(self, i: int) -> tuple[torch.Tensor, torch.Tensor]:
         out = self.renderer.render(self.world_T_cam[i])
-        image = out.image_hw3
-        if self._log_gain[i] != 0.0:
-            image = image * math.exp(self._log_gain[i])
+        image, depth = out.image_hw3.to(self.device), out.depth_hw.to(self.device)
+        gain = self._gain * math.exp(self._log_gain[i])
+        if gain != 1.0:
+            image = image * gain
         if self._blur[i] >= 0.3:
             image = _gaussian_blur_hw3(image, float(self._blur[i]))
         image = image * 255.0
@@ -150,7 +196,7 @@ class SyntheticScene:
             gen.manual_seed((self._noise_seed + i * 1_000_003) % (2**63))
             noise = torch.randn(image.shape, generator=gen, device=self.device, dtype=torch.float32)
             image = image + self.config.noise_std * noise
-        return image.round_().clamp_(0.0, 255.0).to(torch.uint8), out.depth_hw
+        return image.round_().clamp_(0.0, 255.0).to(torch.uint8), depth
 
     def render(self, i: int) -> tuple[np.ndarray, np.ndarray]:
         """Frame ``i``: ``(image_hw3, depth_hw)``, (H, W, 3) uint8 RGB and (H, W) float32 metres (camera z)."""

@@ -2,7 +2,8 @@
 
 ``DIR/images/NNNNN.png`` (8-bit colour; OpenCV writes BGR order as usual), ``DIR/depth/NNNNN.png`` (uint16
 millimetres, 0 = no value), ``DIR/poses.txt`` (one row-major 4×4 ``world_T_cam`` per line), ``DIR/K.txt`` (3×3)
-and ``DIR/synthetic.json`` (the generating configuration). The scene is written into ``DIR.tmp-XXXX`` beside
+and ``DIR/synthetic.json`` (the generating configuration and, for the rooms world, the assets used with their
+authors and licences). The scene is written into ``DIR.tmp-XXXX`` beside
 ``DIR`` and renamed to ``DIR`` only when complete, so ``DIR`` is never seen half-written.
 """
 
@@ -21,6 +22,7 @@ from tqdm import tqdm
 from videomvs import __version__
 from videomvs.errors import ConfigError
 from videomvs.io_utils import write_json_atomic, write_png_atomic, write_text_atomic
+from videomvs.synthetic.meshworld import MeshWorld
 from videomvs.synthetic.world import SyntheticConfig, SyntheticScene
 
 #: Largest depth (m) representable as uint16 millimetres; deeper pixels are written as 0 (no value).
@@ -48,6 +50,20 @@ def rows_text(rows_2d: np.ndarray) -> str:
         rows_2d: (R, C) numbers; e.g. (N, 16) flattened poses or a (3, 3) K.
     """
     return "".join(" ".join(f"{v:.18e}" for v in row) + "\n" for row in np.asarray(rows_2d, dtype=np.float64))
+
+
+def scene_summary(scene: SyntheticScene) -> dict:
+    """What ``synthetic.json`` records: generator, version, config, the room; for the rooms world also the room
+    type, the objects and every model, texture and photo used with its author, licence and source (attribution)."""
+    config = scene.config
+    out = {"generator": "videomvs.synthetic", "version": __version__, "config": dataclasses.asdict(config)}
+    g = scene.generated
+    if isinstance(g, MeshWorld):
+        out.update({"room_size_m": [float(v) for v in g.bounds_max - g.bounds_min], **g.info,
+                    "objects": g.objects, "credits": [dataclasses.asdict(c) for c in g.credits]})
+    else:
+        out.update({"room_size_m": list(g.geometry.room.size), "n_objects": len(g.geometry.objects)})
+    return out
 
 
 def write_scene(config: SyntheticConfig, out_dir: str | os.PathLike, *, progress: bool = True,
@@ -83,10 +99,7 @@ def write_scene(config: SyntheticConfig, out_dir: str | os.PathLike, *, progress
             write_png_atomic(tmp / "depth" / name, depth_to_mm(frame.depth_hw))
         write_text_atomic(tmp / "poses.txt", rows_text(scene.world_T_cam.reshape(-1, 16)))
         write_text_atomic(tmp / "K.txt", rows_text(scene.K_33))
-        write_json_atomic(tmp / "synthetic.json", {
-            "generator": "videomvs.synthetic", "version": __version__, "config": dataclasses.asdict(config),
-            "room_size_m": list(scene.generated.geometry.room.size),
-            "n_objects": len(scene.generated.geometry.objects)})
+        write_json_atomic(tmp / "synthetic.json", scene_summary(scene))
         if out.exists():
             old = Path(tempfile.mkdtemp(prefix=f"{out.name}.old-", dir=out.parent))
             os.replace(out, old / out.name)

@@ -57,6 +57,11 @@ class DataConfig:
     """Number of synthetic validation scenes (seeds synthetic_seed + 1000000 + i)."""
     synthetic_seed: int = 0
     """First seed of the synthetic scenes."""
+    world: Literal["procedural", "rooms", "mix"] = "procedural"
+    """Synthetic world: procedural (analytic shapes, procedural textures), rooms (furniture models and photo
+    textures from Debian packages, docs/synthetic.md) or mix (both, interleaved by --data.rooms-fraction)."""
+    rooms_fraction: float = 0.5
+    """With --data.world mix: fraction of the synthetic scenes (training and validation) from the rooms world."""
     synthetic_frames: int = 200
     """Frames per synthetic scene."""
     synthetic_size: str = "320x256"
@@ -128,6 +133,8 @@ class DataConfig:
             raise ConfigError(f"--data.synthetic-fps must be positive, got {self.synthetic_fps}")
         if self.synthetic_frames < 2:
             raise ConfigError(f"--data.synthetic-frames must be >= 2, got {self.synthetic_frames}")
+        if not 0.0 <= self.rooms_fraction <= 1.0:
+            raise ConfigError(f"--data.rooms-fraction must be in [0, 1], got {self.rooms_fraction}")
         parse_size(self.synthetic_size, "--data.synthetic-size", multiple=1)
         if self.image_size is not None:
             parse_size(self.image_size, "--data.image-size")

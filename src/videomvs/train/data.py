@@ -30,6 +30,7 @@ per-epoch permutation (seeded by ``[seed, epoch]``), split between the processes
 
 from __future__ import annotations
 
+import math
 import os
 from collections import OrderedDict
 from dataclasses import dataclass
@@ -677,11 +678,17 @@ def build_sources(
     synthetic_objects: int | None = None,
     synthetic_texture_size: int = 256,
     synthetic_fps: float = 30.0,
+    synthetic_world: str = "procedural",
+    rooms_fraction: float = 0.5,
     cache_frames: int = 2048,
     max_scenes: int | None = None,
     progress: bool = False,
 ) -> list[FrameSource]:
-    """Scene folders of a split file followed by ``n_synthetic`` synthetic scenes (seeds ``synthetic_seed + i``)."""
+    """Scene folders of a split file followed by ``n_synthetic`` synthetic scenes (seeds ``synthetic_seed + i``).
+
+    ``synthetic_world`` is "procedural", "rooms" or "mix"; with "mix", scene ``i`` comes from the rooms world when
+    ``floor((i + 1)·rooms_fraction) > floor(i·rooms_fraction)``, so the two worlds interleave evenly at that ratio.
+    """
     from tqdm import tqdm
 
     sources: list[FrameSource] = []
@@ -695,13 +702,25 @@ def build_sources(
         from videomvs.synthetic import SyntheticConfig
 
         count = n_synthetic if max_scenes is None else min(n_synthetic, max_scenes)
+        worlds = [scene_world(synthetic_world, i, rooms_fraction) for i in range(count)]
+        if "rooms" in worlds:
+            from videomvs.synthetic.assets import load_index
+
+            load_index()  # fails early, naming the packages, when the assets are missing
         for i in tqdm(range(count), desc="generating synthetic scenes", unit="scene",
                       disable=not progress or None, leave=False):
-            cfg = SyntheticConfig(seed=synthetic_seed + i, n_frames=synthetic_frames, width=synthetic_size[0],
-                                  height=synthetic_size[1], n_objects=synthetic_objects,
+            cfg = SyntheticConfig(seed=synthetic_seed + i, world=worlds[i], n_frames=synthetic_frames,
+                                  width=synthetic_size[0], height=synthetic_size[1], n_objects=synthetic_objects,
                                   texture_size=synthetic_texture_size, fps=synthetic_fps)
             sources.append(SyntheticSource(cfg, cache_frames=cache_frames))
     return sources
+
+
+def scene_world(world: str, i: int, rooms_fraction: float) -> str:
+    """The world of synthetic scene ``i`` for ``--data.world`` (see :func:`build_sources`)."""
+    if world != "mix":
+        return world
+    return "rooms" if math.floor((i + 1) * rooms_fraction) > math.floor(i * rooms_fraction) else "procedural"
 
 
 def samples_summary(samples: Sequence[Sample], sources: Sequence[FrameSource]) -> str:
