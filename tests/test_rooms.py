@@ -140,7 +140,7 @@ def test_frames_are_photometrically_consistent(scenes):
         src_T_ref = torch.from_numpy(np.linalg.inv(poses[j]) @ poses[i])[None]
         warped = inverse_warp(src, depth, src_T_ref, K)
         inside = inverse_warp(torch.ones_like(src[:, :1]), depth, src_T_ref, K)[0, 0] > 0.999  # 4 taps inside
-        return float((warped[0] - ref[0]).abs().mean(0)[inside].mean()), float(inside.float().mean())
+        return float((warped[0] - ref[0]).abs().mean(0)[inside].median()), float(inside.float().mean())
 
     ratios = []
     for i in range(0, len(poses), 15):
@@ -152,9 +152,9 @@ def test_frames_are_photometrically_consistent(scenes):
         if coverage < 0.3:  # the camera turned away
             continue
         bad, _ = error(i, j, 1.3)
-        assert good < 0.03, (i, j, good)
+        assert good < 0.005, (i, j, good)  # median over the pixels: occlusions are a minority
         ratios.append(bad / max(good, 1e-6))
-    assert len(ratios) >= 3 and max(ratios) > 2.0, ratios
+    assert len(ratios) >= 3 and np.median(ratios) > 2.5, ratios
 
 
 @needs_assets
@@ -205,3 +205,14 @@ def test_mix_interleaves_worlds():
     assert all(scene_world("rooms", i, 0.0) == "rooms" for i in range(3))
     assert all(scene_world("mix", i, 0.0) == "procedural" for i in range(5))
     assert math.isclose([scene_world("mix", i, 0.5) for i in range(10)].count("rooms"), 5)
+
+
+@needs_assets
+def test_training_sources_mix_the_worlds():
+    from videomvs.train.data import build_sources
+
+    sources = build_sources(None, None, 4, 5, synthetic_frames=8, synthetic_size=(64, 48),
+                            synthetic_world="mix", rooms_fraction=0.5)
+    assert [s.config.world for s in sources] == ["procedural", "rooms", "procedural", "rooms"]
+    image, depth = sources[1].frame(3)
+    assert image.shape == (48, 64, 3) and image.dtype == np.uint8 and (depth > 0).all()

@@ -90,6 +90,8 @@ class MeshWorld:
         credits: the assets used.
         objects: one description per object id ≥ 1 (``{"name", "kind", "key"}``), for inspection.
         info: a JSON-able summary (room type, floor plan, size) written beside generated scenes.
+        light_hosts: per light, the object id of the lamp it sits in (0 = none); a lamp casts no shadow of its
+            own light (its shade and arms would otherwise darken the room around it).
     """
 
     parts: list[MeshPart]
@@ -104,6 +106,7 @@ class MeshWorld:
     credits: list[AssetCredit] = field(default_factory=list)
     objects: list[dict] = field(default_factory=list)
     info: dict = field(default_factory=dict)
+    light_hosts: list[int] = field(default_factory=list)
 
     @property
     def n_triangles(self) -> int:

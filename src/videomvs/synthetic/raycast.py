@@ -576,10 +576,12 @@ class MeshRenderer:
         return scene
 
     def _occlusion_scene(self) -> Any:
-        """The scene of the shadow casters (all but emissive triangles), or None when there are none."""
+        """The scene of the shadow casters (all but emissive triangles and the lamps that host lights,
+        :attr:`MeshWorld.light_hosts`), or None when there are none."""
         if self._occluders is None:
-            emissive = self._mesh.emissive_t
-            scene = self._scene if not emissive.any() else self._raycasting_scene(~emissive)
+            hosts = [h for h in self.world.light_hosts if h > 0]
+            skip = self._mesh.emissive_t | np.isin(self._mesh.info_t2[:, 1], hosts)
+            scene = self._scene if not skip.any() else self._raycasting_scene(~skip)
             self._occluders = (scene,)  # built once, even when None
         return self._occluders[0]
 

@@ -64,6 +64,12 @@ PROGRAMS: dict[str, list[tuple[str, tuple[int, int], str]]] = {
                ("dresser", (0, 2), "wall"), ("table", (0, 1), "table"), ("armchair", (0, 1), "free"),
                ("plant", (1, 2), "corner"), ("lamp", (0, 1), "corner")],
 }
+#: What fills a room after its program: (kind, placement).
+FILL: list[tuple[str, str]] = [("shelf", "wall"), ("dresser", "wall"), ("plant", "corner"), ("plant", "free"),
+                               ("armchair", "free"), ("chair", "wall"), ("wall_decor", "wall"), ("lamp", "corner"),
+                               ("coffee_table", "free"), ("wardrobe", "wall")]
+#: Tallest small object (m) put on a shelf inside a piece (bookcases: the shelf above is not modelled).
+SHELF_GAP = 0.22
 #: Kinds whose tops carry small objects.
 SUPPORTS = ("table", "coffee_table", "desk", "dresser", "shelf", "kitchen_lower")
 
@@ -152,6 +158,7 @@ class _Builder:
         self._credited: set[tuple[str, str]] = set()
         self.objects: list[dict] = []
         self.lights: list[PointLight] = []
+        self.light_hosts: list[int] = []  # per light: the object id of its lamp, 0 = none
         self.targets: list[np.ndarray] = []
         self._models: dict[str, object] = {}
         #: object id -> (model, centre (2,), base z, yaw, kind) of every placed model
@@ -195,6 +202,10 @@ class _Builder:
                  object_id: int = 0) -> None:
         v, t, uv = quad(corner, np.asarray(edge_u, float), np.asarray(edge_v, float), uv0, uv_size)
         self.parts.append(MeshPart(v, t, uv, None, material, object_id))
+
+    def add_light(self, light: PointLight, host: int = 0) -> None:
+        self.lights.append(light)
+        self.light_hosts.append(int(host))
 
     def add_model(self, model, center_xy: np.ndarray, z: float, yaw: float, kind: str) -> int:
         """Place ``model`` (its frame: footprint centred at the origin, base at z = 0, front −y) at ``center_xy``,
@@ -335,7 +346,7 @@ def _architecture(b: _Builder, plan: _Plan, height: float) -> None:
     lo = np.array([-margin, -margin])
     hi = np.array([lx + margin, ly + margin])
     top = height + float(rng.uniform(3.0, 6.0))
-    gain = float(rng.uniform(0.8, 1.2))
+    gain = float(rng.uniform(0.45, 0.8))  # daylight outside, seen through windows (the exposure is the room's)
     corners = [np.array([lo[0], lo[1]]), np.array([hi[0], lo[1]]), np.array([hi[0], hi[1]]), np.array([lo[0], hi[1]])]
     for i in range(4):
         a, c = corners[i], corners[(i + 1) % 4]
@@ -411,8 +422,8 @@ def _set_opening(b: _Builder, plan: _Plan, wall: _Wall, model, kind: str, s0: fl
     else:
         tint = np.clip(np.array([0.92, 0.97, 1.05]) + rng.uniform(-0.04, 0.04, 3), 0.0, None)
         p = wall.point(0.5 * (s0 + s1), 0.5 * (z0 + z1), 0.4)
-        b.lights.append(PointLight(tuple(float(v) for v in p), float(rng.uniform(0.5, 1.1) * model.width),
-                                   tuple(float(v) for v in tint), float(rng.uniform(2.0, 3.5))))
+        b.add_light(PointLight(tuple(float(v) for v in p), float(rng.uniform(0.5, 1.1) * model.width),
+                               tuple(float(v) for v in tint), float(rng.uniform(2.0, 3.5))))
 
 
 def _corridor(b: _Builder, wall: _Wall, s0: float, s1: float, z1: float, thickness: float) -> None:
@@ -576,31 +587,38 @@ def _kitchen_run(b: _Builder, plan: _Plan, height: float) -> list[int]:
     return ids
 
 
-def _small_objects(b: _Builder, supports: list[tuple[int, object, np.ndarray, float, float]], budget: int) -> None:
-    """Put up to ``budget`` small objects on the tops of ``supports`` (object id, model, centre, base z, yaw)."""
+def _small_objects(b: _Builder, supports: list[tuple[object, np.ndarray, float, float, str]], budget: int) -> None:
+    """Put up to ``budget`` small objects on ``supports`` (model, centre, base z, yaw, kind), resting at the
+    support's ``dropOnTopElevation``: on its top, or on the shelf at that height inside it (then only items lower
+    than :data:`SHELF_GAP` fit); each item turned at random and kept inside the support's footprint. Desks and
+    dressers sometimes get a table lamp first."""
     rng = b.rng
     smalls = [m for m in b.index.by_kind("small") if max(m.width, m.depth) <= 0.5 and m.height <= 0.45]
+    lamps = [m for m in b.index.by_kind("table_lamp") if max(m.width, m.depth) <= 0.5 and m.height <= 0.8]
     if not smalls:
         return
-    for _oid, model, centre, z, yaw in supports:
+    for model, centre, z, yaw, kind in supports:
         if budget <= 0:
             break
         top = model.drop_on_top
         if top is None or top <= 0.05:
             continue
+        inside = top < model.height - 0.05  # a shelf inside the piece, not its top
         placed: list[tuple[np.ndarray, float]] = []
-        for _ in range(int(rng.integers(1, 4))):
-            item = smalls[int(rng.integers(len(smalls)))]
-            hx, hy = 0.5 * (model.width - item.width) - 0.02, 0.5 * (model.depth - item.depth) - 0.02
-            if hx <= 0 or hy <= 0 or top + item.height > (model.height if model.height > top + 0.2 else 9.0) + 0.6:
+        for k in range(int(rng.integers(1, 5))):
+            lamp = k == 0 and not inside and lamps and kind in ("desk", "dresser") and rng.uniform() < 0.35
+            item = lamps[int(rng.integers(len(lamps)))] if lamp else smalls[int(rng.integers(len(smalls)))]
+            radius = 0.5 * math.hypot(item.width, item.depth)
+            hx, hy = 0.5 * model.width - radius - 0.01, 0.5 * model.depth - radius - 0.01
+            if hx <= 0 or hy <= 0 or (inside and item.height > SHELF_GAP):
                 continue
             local = np.array([rng.uniform(-hx, hx), rng.uniform(-hy, hy)])
-            radius = 0.5 * math.hypot(item.width, item.depth)
             if any(np.linalg.norm(local - p) < radius + r for p, r in placed):
                 continue
             placed.append((local, radius))
             pos = centre + _rot_z(yaw)[:2, :2] @ local
-            b.add_model(item, pos, z + top, yaw + float(rng.uniform(-math.pi, math.pi)), "small")
+            b.add_model(item, pos, z + top, yaw + float(rng.uniform(-math.pi, math.pi)),
+                        "table_lamp" if lamp else "small")
             budget -= 1
 
 
@@ -644,64 +662,67 @@ def _ceiling_lamps(b: _Builder, plan: _Plan, height: float) -> None:
     for i in range(n):
         x0, y0, x1, y1 = plan.floor_rects[i % len(plan.floor_rects)]
         pos = np.array([rng.uniform(0.35, 0.65) * (x1 - x0) + x0, rng.uniform(0.35, 0.65) * (y1 - y0) + y0])
-        z_light = height - 0.3
+        z_light, host = height - 0.3, 0
         if lamps:
             lamp = lamps[int(rng.integers(len(lamps)))]
             yaw = float(rng.uniform(-math.pi, math.pi))
-            b.add_model(lamp, pos, height - lamp.height, yaw, "ceiling_lamp")
+            host = b.add_model(lamp, pos, height - lamp.height, yaw, "ceiling_lamp")
             z_light = height - lamp.height - 0.05
             if lamp.light_sources:  # the catalog's bulb, in the lamp's frame
                 bulb = _rot_z(yaw) @ np.asarray(lamp.light_sources[0].position)
                 pos, z_light = pos + bulb[:2], float(height - lamp.height + bulb[2])
         warm = np.array([1.0, 0.95, 0.85]) + rng.uniform(-0.04, 0.04, 3)
-        b.lights.append(PointLight((float(pos[0]), float(pos[1]), float(z_light)),
-                                   float(rng.uniform(0.9, 1.5) / n), tuple(float(v) for v in warm),
-                                   float(rng.uniform(2.0, 3.5))))
+        b.add_light(PointLight((float(pos[0]), float(pos[1]), float(z_light)), float(rng.uniform(0.9, 1.5) / n),
+                               tuple(float(v) for v in warm), float(rng.uniform(2.0, 3.5))), host)
+
+
+def _place(b: _Builder, plan: _Plan, height: float, kind: str, how: str, chairs: list) -> int:
+    """Place one piece of ``kind`` the ``how`` way (see :data:`PROGRAMS`); returns how many objects it added."""
+    rng = b.rng
+    if how == "kitchen":
+        return len(_kitchen_run(b, plan, height))
+    models = b.index.by_kind(kind)
+    model = _pick(rng, models, max_height=height - 0.1, max_footprint=min(plan.size) - 0.8)
+    if model is None:
+        return 0
+    if how == "rug":
+        return int(_free_standing_flat(b, plan, model))
+    if how == "desk":
+        oid = _against_wall(b, plan, model, kind)
+        if oid is None:
+            return 0
+        return 1 + _chair_at_desk(b, plan, model, _pick(rng, chairs, max_footprint=0.7))
+    if how == "table":
+        return len(_table_with_chairs(b, plan, model, chairs))
+    if how in ("wall", "corner"):
+        return int(_against_wall(b, plan, model, kind, corner=how == "corner") is not None)
+    return int(_free_standing(b, plan, model, kind) is not None)
 
 
 def _furnish(b: _Builder, plan: _Plan, height: float, n_objects: int | None) -> str:
+    """The room type's program, then pieces of :data:`FILL` until the budget or the free floor runs out, then
+    small objects on the supports; returns the room type."""
     rng = b.rng
     room_type = list(PROGRAMS)[int(rng.integers(len(PROGRAMS)))]
-    program = PROGRAMS[room_type]
-    budget = n_objects if n_objects is not None else int(np.clip(round(plan.area * rng.uniform(0.5, 0.9)), 6, 30))
+    budget = n_objects if n_objects is not None else int(np.clip(round(plan.area * rng.uniform(0.6, 1.1)), 8, 40))
     chairs = b.index.by_kind("chair")
     placed = 0
-    for kind, (lo, hi), how in program:
+    for kind, (lo, hi), how in PROGRAMS[room_type]:
         for _ in range(int(rng.integers(lo, hi + 1))):
-            if placed >= budget:
-                break
-            if how == "kitchen":
-                placed += len(_kitchen_run(b, plan, height))
-                continue
-            models = b.index.by_kind("table" if how == "table" else kind)
-            if how == "desk":
-                models = b.index.by_kind("desk")
-            model = _pick(rng, models, max_height=height - 0.1, max_footprint=min(plan.size) - 0.8)
-            if model is None:
-                continue
-            if how == "rug":
-                _free_standing_flat(b, plan, model)
-                placed += 1
-            elif how in ("table", "desk"):
-                if how == "desk":
-                    oid = _against_wall(b, plan, model, "desk")
-                    ids = [] if oid is None else [oid]
-                    if oid is not None and chairs:
-                        _chair_at_desk(b, plan, model, _pick(rng, chairs, max_footprint=0.7))
-                else:
-                    ids = _table_with_chairs(b, plan, model, chairs)
-                placed += len(ids)
-            elif how in ("wall", "corner"):
-                oid = _against_wall(b, plan, model, kind, corner=how == "corner")
-                placed += oid is not None
-            else:
-                placed += _free_standing(b, plan, model, kind) is not None
-    supports = [(oid, m, c, z, yaw) for oid, (m, c, z, yaw, kind) in b.placements.items() if kind in SUPPORTS]
-    _small_objects(b, supports, int(rng.integers(4, 16)) if n_objects is None else max(n_objects // 2, 0))
+            if placed < budget:
+                placed += _place(b, plan, height, kind, how, chairs)
+    failures = 0
+    while placed < budget and failures < 12:
+        kind, how = FILL[int(rng.integers(len(FILL)))]
+        added = _place(b, plan, height, kind, how, chairs)
+        placed += added
+        failures += added == 0
+    supports = [p for p in b.placements.values() if p[4] in SUPPORTS]
+    _small_objects(b, supports, int(rng.integers(8, 26)) if n_objects is None else max(n_objects // 2, 0))
     return room_type
 
 
-def _free_standing_flat(b: _Builder, plan: _Plan, model) -> None:
+def _free_standing_flat(b: _Builder, plan: _Plan, model) -> bool:
     """A rug: on the floor anywhere inside the plan, no footprint (furniture may stand on it)."""
     rng = b.rng
     lx, ly = plan.size
@@ -711,12 +732,14 @@ def _free_standing_flat(b: _Builder, plan: _Plan, model) -> None:
         corners = _rect_corners(centre, (0.5 * model.width, 0.5 * model.depth), yaw)
         if not (plan.mask(corners, margin=0.05) & (1 - plan.inside)).any():
             b.add_model(model, centre, 0.002, yaw, "rug")
-            return
+            return True
+    return False
 
 
-def _chair_at_desk(b: _Builder, plan: _Plan, desk, chair) -> None:
+def _chair_at_desk(b: _Builder, plan: _Plan, desk, chair) -> int:
+    """A chair in front of the desk just placed, facing it; returns 1 if it fits, else 0."""
     if chair is None:
-        return
+        return 0
     _, centre, _, yaw, _ = b.placements[len(b.objects)]
     front = _rot_z(yaw)[:2, :2] @ np.array([0.0, -1.0])
     pos = centre + front * (0.5 * desk.depth + 0.5 * chair.depth - 0.2)
@@ -726,9 +749,10 @@ def _chair_at_desk(b: _Builder, plan: _Plan, desk, chair) -> None:
     desk_mask = plan.mask(_rect_corners(centre, (0.5 * desk.width, 0.5 * desk.depth), yaw), margin=0.02)
     if (m & (plan.occupied & (1 - desk_mask))).any() or (m & plan.reserved).any() or \
             not plan.enough_free(plan.occupied | m):
-        return
+        return 0
     plan.occupied = plan.occupied | m
     b.add_model(chair, pos, chair.elevation, chair_yaw, "chair")
+    return 1
 
 
 def generate_rooms(rng: np.random.Generator, index=None, *, n_objects: int | None = None,
@@ -775,13 +799,14 @@ def generate_rooms(rng: np.random.Generator, index=None, *, n_objects: int | Non
                       "size_m": [lx, ly, height], "floor_polygon_m": plan.polygon.tolist(),
                       "n_furniture": sum(o["kind"] not in ("small", "picture", "door", "window") for o in b.objects),
                       "n_small": sum(o["kind"] == "small" for o in b.objects),
-                      "n_triangles": int(sum(len(p.triangles_t3) for p in b.parts))})
+                      "n_triangles": int(sum(len(p.triangles_t3) for p in b.parts))}, b.light_hosts)
 
 
 def _lamp_lights(b: _Builder) -> None:
     """Half of the floor and table lamps are switched on: a warm light just below their top."""
     rng = b.rng
-    for model, centre, z, _yaw, kind in list(b.placements.values()):
+    for oid, (model, centre, z, _yaw, kind) in list(b.placements.items()):
         if kind in ("lamp", "table_lamp") and rng.uniform() < 0.5:
             p = (float(centre[0]), float(centre[1]), float(z + 0.85 * model.height))
-            b.lights.append(PointLight(p, float(rng.uniform(0.2, 0.5)), (1.0, 0.9, 0.75), float(rng.uniform(1.0, 2.0))))
+            b.add_light(PointLight(p, float(rng.uniform(0.2, 0.5)), (1.0, 0.9, 0.75), float(rng.uniform(1.0, 2.0))),
+                        oid)

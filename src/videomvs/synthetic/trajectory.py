@@ -129,13 +129,14 @@ def _wrap(angle: float) -> float:
     return (angle + math.pi) % (2 * math.pi) - math.pi
 
 
-def _pick_view(rng: np.random.Generator, p: np.ndarray, targets: np.ndarray, yaw: float | None) -> tuple[float, float]:
+def _pick_view(rng: np.random.Generator, p: np.ndarray, targets: np.ndarray, yaw: float | None,
+               look_distance: tuple[float, float] = LOOK_DISTANCE) -> tuple[float, float]:
     pitch_lo, pitch_hi = (math.radians(a) for a in PITCH_RANGE_DEG)
     if len(targets):
         d = targets - p
         dist = np.linalg.norm(d, axis=1)
         pitch = np.arctan2(d[:, 2], np.hypot(d[:, 0], d[:, 1]))
-        valid = (dist >= LOOK_DISTANCE[0]) & (dist <= LOOK_DISTANCE[1]) & (pitch >= pitch_lo) & (pitch <= pitch_hi)
+        valid = (dist >= look_distance[0]) & (dist <= look_distance[1]) & (pitch >= pitch_lo) & (pitch <= pitch_hi)
         if valid.any():
             weights = valid.astype(np.float64)
             if yaw is not None:
@@ -147,7 +148,8 @@ def _pick_view(rng: np.random.Generator, p: np.ndarray, targets: np.ndarray, yaw
 
 
 def generate_trajectory(rng: np.random.Generator, free: FreeSpace, targets: np.ndarray, n_frames: int, *,
-                        fps: float = 30.0, speed_range: tuple[float, float] = (0.1, 0.5)) -> np.ndarray:
+                        fps: float = 30.0, speed_range: tuple[float, float] = (0.1, 0.5),
+                        look_distance: tuple[float, float] = LOOK_DISTANCE) -> np.ndarray:
     """A hand-held scanning trajectory.
 
     Args:
@@ -157,6 +159,7 @@ def generate_trajectory(rng: np.random.Generator, free: FreeSpace, targets: np.n
         n_frames: number of poses.
         fps: frame rate (Hz) that speeds refer to.
         speed_range: (min, max) walking speed in m/s while moving (pauses have speed 0).
+        look_distance: (min, max) distance in m of the points the camera picks to look at.
     Returns:
         (n_frames, 4, 4) float64 ``world_T_cam``.
     """
@@ -186,7 +189,7 @@ def generate_trajectory(rng: np.random.Generator, free: FreeSpace, targets: np.n
     # view direction: hold, pan (sometimes fast), hold ...
     yaw = np.empty(n_frames)
     pitch = np.empty(n_frames)
-    cur_yaw, cur_pitch = _pick_view(rng, positions[0], targets, None)
+    cur_yaw, cur_pitch = _pick_view(rng, positions[0], targets, None, look_distance)
     f = 0
     while f < n_frames:
         hold = max(int(round(rng.uniform(1.0, 3.5) * fps)), 1)
@@ -194,7 +197,7 @@ def generate_trajectory(rng: np.random.Generator, free: FreeSpace, targets: np.n
         f += hold
         if f >= n_frames:
             break
-        new_yaw, new_pitch = _pick_view(rng, positions[f], targets, cur_yaw)
+        new_yaw, new_pitch = _pick_view(rng, positions[f], targets, cur_yaw, look_distance)
         turn = float(np.clip(_wrap(new_yaw - cur_yaw), -math.radians(110), math.radians(110)))
         fast = rng.uniform() < 0.25
         rate = math.radians(180 if fast else 90)  # mean angular speed limit (rad/s)

@@ -20,11 +20,13 @@ from videomvs.synthetic.intrinsics import sample_intrinsics
 from videomvs.synthetic.meshworld import MeshWorld
 from videomvs.synthetic.render import Renderer, RenderOutput, limit_cpu_threads
 from videomvs.synthetic.scene import GeneratedScene, generate_scene
-from videomvs.synthetic.trajectory import smooth_noise, generate_trajectory
+from videomvs.synthetic.trajectory import LOOK_DISTANCE, generate_trajectory, smooth_noise
 
 
 #: The synthetic worlds.
 WORLDS = ("procedural", "rooms")
+#: Distances (m) of the points the camera looks at in the rooms world: close-ups of furniture and corners too.
+ROOMS_LOOK_DISTANCE = (0.5, 5.0)
 
 
 @dataclass
@@ -129,7 +131,9 @@ class SyntheticScene:
         self.K_33 = sample_intrinsics(rng, config.width, config.height, config.hfov_deg)
         self.world_T_cam = generate_trajectory(rng, self.generated.free_space, self.generated.targets,
                                                config.n_frames, fps=config.fps,
-                                               speed_range=(config.min_speed, config.max_speed))
+                                               speed_range=(config.min_speed, config.max_speed),
+                                               look_distance=ROOMS_LOOK_DISTANCE if config.world == "rooms"
+                                               else LOOK_DISTANCE)
         n = config.n_frames
         self._log_gain = smooth_noise(rng, n, 1.5 * config.fps, config.exposure_jitter)
         self._blur = rng.uniform(0.0, 1.0, n) * config.blur_sigma
