@@ -229,7 +229,11 @@ class _Builder:
         self.objects.append({"name": model.name, "kind": kind, "key": model.key})
         self.placements[object_id] = (model, np.asarray(center_xy, float).copy(), float(z), float(yaw), kind)
         self.credit(model)
+        # worth looking at: its middle, and its top where things stand on it (counted twice: people scanning a
+        # room look at furniture more than at bare walls)
         self.targets.append(np.array([center_xy[0], center_xy[1], z + 0.5 * model.height]))
+        if model.drop_on_top is not None and kind not in ("small", "door", "window"):
+            self.targets += [np.array([center_xy[0], center_xy[1], z + model.drop_on_top])] * 2
         return object_id
 
 
@@ -784,12 +788,12 @@ def generate_rooms(rng: np.random.Generator, index=None, *, n_objects: int | Non
 
     # points worth looking at: objects (already in), walls, corners, the floor
     lx, ly = plan.size
-    for _ in range(16):
+    for _ in range(6):
         w = plan.walls[int(rng.integers(len(plan.walls)))]
         b.targets.append(w.point(float(rng.uniform(0.1, w.length - 0.1)), float(rng.uniform(0.3, height - 0.3)), 0.0))
     for p in plan.polygon:
         b.targets.append(np.array([p[0], p[1], float(rng.uniform(0.2, height - 0.2))]))
-    for _ in range(6):
+    for _ in range(4):
         x0, y0, x1, y1 = plan.floor_rects[int(rng.integers(len(plan.floor_rects)))]
         b.targets.append(np.array([rng.uniform(x0 + 0.3, x1 - 0.3), rng.uniform(y0 + 0.3, y1 - 0.3), 0.0]))
     free = FreeSpace(plan.clearance(plan.occupied), CELL)
