@@ -1017,22 +1017,15 @@ def _plasma_photos(folder: Path) -> list[TextureAsset]:
             continue
         path, size = _pick_resolution(images)
         name, author, licence = _plasma_metadata(wallpaper)
-        out.append(
-            TextureAsset(
-                key=f"{PLASMA_LIBRARY}/{wallpaper.name}",
-                name=name,
-                category="photo",
-                library=PLASMA_LIBRARY,
-                path=str(path),
-                member=None,
-                width=None,
-                height=None,
-                pixel_size=size,
-                creator=author,
-                licence=licence,
-            )
-        )
+        out.append(_photo(PLASMA_LIBRARY, wallpaper.name, name, path, size, author, licence))
     return out
+
+
+def _photo(library: str, ident: str, name: str, path: Path, size: tuple[int, int] | None, author: str,
+           licence: str) -> TextureAsset:
+    """A photo's index entry (no physical size)."""
+    return TextureAsset(key=f"{library}/{ident}", name=name, category="photo", library=library, path=str(path),
+                        member=None, width=None, height=None, pixel_size=size, creator=author, licence=licence)
 
 
 def _gnome_credits(copyright_file: Path) -> list[tuple[str, str, str]]:
@@ -1104,21 +1097,8 @@ def _gnome_photos(sources: AssetSources) -> list[TextureAsset]:
                 author, licence = a or author, lic or licence
                 break
         variant = {"-l": " (light)", "-d": " (dark)"}.get(path.stem[-2:], "")
-        out.append(
-            TextureAsset(
-                key=f"{GNOME_LIBRARY}/{path.stem}",
-                name=names.get(path.name, path.stem) + variant,
-                category="photo",
-                library=GNOME_LIBRARY,
-                path=str(path),
-                member=None,
-                width=None,
-                height=None,
-                pixel_size=size,
-                creator=author,
-                licence=licence,
-            )
-        )
+        out.append(_photo(GNOME_LIBRARY, path.stem, names.get(path.name, path.stem) + variant, path, size, author,
+                          licence))
     return out
 
 

@@ -59,7 +59,7 @@ import numpy as np
 import torch
 
 from videomvs.synthetic.meshworld import MeshWorld
-from videomvs.synthetic.render import RenderOutput
+from videomvs.synthetic.render import RenderOutput, check_camera
 from videomvs.synthetic.scene import DirectionalLight, PointLight
 
 if "NUMBA_THREADING_LAYER" not in os.environ:
@@ -508,13 +508,7 @@ class MeshRenderer:
                  cpu_threads: int | None = None, shadows: bool = DEFAULT_SHADOWS, shadow_lights: int = 1,
                  max_texture_size: int = MAX_TEXTURE_SIZE,
                  background: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> None:
-        K_33 = np.asarray(K_33, dtype=np.float64)
-        if K_33.shape != (3, 3) or K_33[0, 1] != 0 or K_33[1, 0] != 0 or K_33[0, 0] <= 0 or K_33[1, 1] <= 0:
-            raise ValueError(f"K_33 must be a (3, 3) zero-skew pinhole matrix, got {K_33!r}")
-        if width < 1 or height < 1:
-            raise ValueError(f"image size must be positive, got {width}x{height}")
-        if cpu_threads is not None and cpu_threads < 1:
-            raise ValueError(f"cpu_threads must be ≥ 1 or None, got {cpu_threads}")
+        K_33 = check_camera(K_33, width, height, cpu_threads)
         if shadow_lights < 0:
             raise ValueError(f"shadow_lights must be ≥ 0, got {shadow_lights}")
         self.world = world

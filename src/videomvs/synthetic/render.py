@@ -68,6 +68,23 @@ class RenderOutput:
     primitive_hw: torch.Tensor
 
 
+def check_camera(K_33: np.ndarray, width: int, height: int, cpu_threads: int | None) -> np.ndarray:
+    """Validate a renderer's camera and thread count; returns ``K_33`` as float64.
+
+    Raises:
+        ValueError: ``K_33`` is not a (3, 3) zero-skew pinhole matrix, the size is not positive or
+            ``cpu_threads`` is below 1.
+    """
+    K_33 = np.asarray(K_33, dtype=np.float64)
+    if K_33.shape != (3, 3) or K_33[0, 1] != 0 or K_33[1, 0] != 0 or K_33[0, 0] <= 0 or K_33[1, 1] <= 0:
+        raise ValueError(f"K_33 must be a (3, 3) zero-skew pinhole matrix, got {K_33!r}")
+    if width < 1 or height < 1:
+        raise ValueError(f"image size must be positive, got {width}x{height}")
+    if cpu_threads is not None and cpu_threads < 1:
+        raise ValueError(f"cpu_threads must be ≥ 1 or None, got {cpu_threads}")
+    return K_33
+
+
 @contextlib.contextmanager
 def limit_cpu_threads(n: int | None, device: torch.device) -> Iterator[None]:
     """Run the block with at most ``n`` torch intra-op threads when ``device`` is the CPU (restored afterwards).
@@ -116,13 +133,7 @@ class Renderer:
 
     def __init__(self, geometry: SceneGeometry, K_33: np.ndarray, width: int, height: int, *,
                  device: str | torch.device = "cpu", cpu_threads: int | None = 1) -> None:
-        K_33 = np.asarray(K_33, dtype=np.float64)
-        if K_33.shape != (3, 3) or K_33[0, 1] != 0 or K_33[1, 0] != 0 or K_33[0, 0] <= 0 or K_33[1, 1] <= 0:
-            raise ValueError(f"K_33 must be a (3, 3) zero-skew pinhole matrix, got {K_33!r}")
-        if width < 1 or height < 1:
-            raise ValueError(f"image size must be positive, got {width}x{height}")
-        if cpu_threads is not None and cpu_threads < 1:
-            raise ValueError(f"cpu_threads must be ≥ 1 or None, got {cpu_threads}")
+        K_33 = check_camera(K_33, width, height, cpu_threads)
         if len(geometry.objects) > MAX_OBJECTS:
             raise ValueError(f"at most {MAX_OBJECTS} objects, got {len(geometry.objects)}")
         for obj in geometry.objects:

@@ -33,7 +33,7 @@ import numpy as np
 
 from videomvs.synthetic import assets as assets_mod
 from videomvs.synthetic.meshworld import AssetCredit, MeshPart, MeshWorld, SurfaceMaterial
-from videomvs.synthetic.scene import FreeSpace, PointLight
+from videomvs.synthetic.scene import FreeSpace, PointLight, clearance_map, largest_free_area
 
 #: Horizontal side range (m) of the bounding rectangle and height range (m) of the ceiling.
 SIDE_RANGE = (3.0, 7.0)
@@ -277,18 +277,10 @@ class _Plan:
             out = cv2.dilate(out, np.ones((k, k), np.uint8))
         return out
 
-    def clearance(self, occupied: np.ndarray) -> np.ndarray:
-        free = np.pad(1 - occupied, 1)
-        dist = cv2.distanceTransform(free, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)[1:-1, 1:-1]
-        return (np.maximum(dist - 0.5, 0.0) * CELL).astype(np.float32)
-
     def enough_free(self, occupied: np.ndarray) -> bool:
-        region = (self.clearance(occupied) >= FREE_CLEARANCE).astype(np.uint8)
-        n, _, stats, _ = cv2.connectedComponentsWithStats(region, connectivity=4)
-        if n <= 1:
-            return False
-        largest = stats[1:, cv2.CC_STAT_AREA].max() * CELL * CELL
-        return largest >= min(max(1.5, 0.2 * self.area), 0.35 * self.area)
+        """Whether ``occupied`` leaves a connected region of :data:`FREE_CLEARANCE` big enough for the camera."""
+        largest = largest_free_area(occupied, CELL, FREE_CLEARANCE)
+        return largest > 0 and largest >= min(max(1.5, 0.2 * self.area), 0.35 * self.area)
 
     def try_occupy(self, corners_42: np.ndarray, *, keep_free: bool = True) -> bool:
         """Occupy the footprint unless it collides, leaves the plan or closes the camera's free space."""
@@ -796,7 +788,7 @@ def generate_rooms(rng: np.random.Generator, index=None, *, n_objects: int | Non
     for _ in range(4):
         x0, y0, x1, y1 = plan.floor_rects[int(rng.integers(len(plan.floor_rects)))]
         b.targets.append(np.array([rng.uniform(x0 + 0.3, x1 - 0.3), rng.uniform(y0 + 0.3, y1 - 0.3), 0.0]))
-    free = FreeSpace(plan.clearance(plan.occupied), CELL)
+    free = FreeSpace(clearance_map(plan.occupied, CELL), CELL)
     return MeshWorld(b.parts, b.materials, b.textures, b.lights, ambient, free, np.array(b.targets, float),
                      np.array([0.0, 0.0, 0.0]), np.array([lx, ly, height]), b.credits, b.objects,
                      {"room_type": room_type, "shape": "L" if len(plan.polygon) == 6 else "rectangle",

@@ -210,6 +210,29 @@ _KINDS = ("box_wall", "box_free", "box_stack", "sphere", "cylinder", "quad_leani
 _KIND_P = np.array([0.22, 0.12, 0.12, 0.12, 0.14, 0.07, 0.09, 0.04, 0.08])
 
 
+def clearance_map(occupied: np.ndarray, cell: float) -> np.ndarray:
+    """Distance (m) from each cell centre of an occupancy grid to the nearest occupied cell or the grid's border
+    (the walls); 0 on occupied cells.
+
+    Args:
+        occupied: (ny, nx) uint8, 1 = occupied.
+        cell: side of a cell in metres.
+    Returns:
+        (ny, nx) float32 metres, as :class:`FreeSpace` holds it.
+    """
+    free = np.pad(1 - occupied, 1)  # the padding (value 0) is the walls
+    dist = cv2.distanceTransform(free, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)[1:-1, 1:-1]
+    return (np.maximum(dist - 0.5, 0.0) * cell).astype(np.float32)
+
+
+def largest_free_area(occupied: np.ndarray, cell: float, clearance: float) -> float:
+    """Area (m²) of the largest 4-connected region whose cells keep at least ``clearance`` (m) from everything
+    occupied (see :func:`clearance_map`); 0 when there is none."""
+    region = (clearance_map(occupied, cell) >= clearance).astype(np.uint8)
+    n, _, stats, _ = cv2.connectedComponentsWithStats(region, connectivity=4)
+    return 0.0 if n <= 1 else float(stats[1:, cv2.CC_STAT_AREA].max() * cell * cell)
+
+
 class _Builder:
     """Mutable state of one generation: textures, occupancy grid, placed objects."""
 
@@ -246,18 +269,12 @@ class _Builder:
         return mask
 
     def clearance(self, occupied: np.ndarray) -> np.ndarray:
-        free = np.pad(1 - occupied, 1)  # the padding (value 0) is the walls
-        dist = cv2.distanceTransform(free, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)[1:-1, 1:-1]
-        return (np.maximum(dist - 0.5, 0.0) * _CELL).astype(np.float32)
+        return clearance_map(occupied, _CELL)
 
     def enough_free(self, occupied: np.ndarray) -> bool:
-        region = (self.clearance(occupied) >= FREE_CLEARANCE).astype(np.uint8)
-        n, labels, stats, _ = cv2.connectedComponentsWithStats(region, connectivity=4)
-        if n <= 1:
-            return False
-        largest = stats[1:, cv2.CC_STAT_AREA].max() * _CELL * _CELL
+        largest = largest_free_area(occupied, _CELL, FREE_CLEARANCE)
         area = self.size[0] * self.size[1]
-        return largest >= min(max(1.5, 0.2 * area), 0.5 * (self.size[0] - 1.2) * (self.size[1] - 1.2))
+        return largest > 0 and largest >= min(max(1.5, 0.2 * area), 0.5 * (self.size[0] - 1.2) * (self.size[1] - 1.2))
 
     def try_place(self, obj: Primitive, mask: np.ndarray | None) -> Primitive | None:
         """Add ``obj`` (giving it a texture) unless it leaves the room, its footprint collides with another one
