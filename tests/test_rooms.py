@@ -216,3 +216,17 @@ def test_training_sources_mix_the_worlds():
     assert [s.config.world for s in sources] == ["procedural", "rooms", "procedural", "rooms"]
     image, depth = sources[1].frame(3)
     assert image.shape == (48, 64, 3) and image.dtype == np.uint8 and (depth > 0).all()
+
+
+def test_synth_rooms_cli_without_assets_exits_2(tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, VIDEOMVS_ASSET_ROOT=str(tmp_path / "none"), VIDEOMVS_CACHE=str(tmp_path / "cache"))
+    out = tmp_path / "scene"
+    result = subprocess.run([sys.executable, "-m", "videomvs.cli", "synth", "--world", "rooms", "--out", str(out),
+                             "--frames", "3", "--no-progress"], capture_output=True, text=True, env=env)
+    assert result.returncode == 2, result.stderr
+    assert "sweethome3d-furniture" in result.stderr and "Traceback" not in result.stderr
+    assert not out.exists()

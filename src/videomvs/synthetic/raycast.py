@@ -34,8 +34,9 @@ Shading (one Numba pass over the pixels, image rows in parallel, float64 arithme
 * hard shadows (on by default, see :class:`MeshRenderer` for the cost): for the ``shadow_lights`` brightest
   lights (fixed for the world, so the lighting does not change with the view), one occlusion ray per pixel they
   light (Embree any-hit ``test_occlusions``), from the hit point pushed off the surface by
-  ``SHADOW_OFFSET·(1 + depth)`` m to a fraction ``SHADOW_OFFSET`` short of the light. Emissive parts (lamp shades,
-  window views) cast no shadows: when the world has any, the occlusion rays use a second scene without them.
+  ``SHADOW_OFFSET·(1 + depth)`` m to a fraction ``SHADOW_OFFSET`` short of the light. Emissive parts (window
+  views) and the lamps that host lights (:attr:`MeshWorld.light_hosts`: a shade or chandelier arms around its own
+  bulb would darken the room around it) cast no shadows: the occlusion rays then use a second scene without them.
 
 Rays that hit nothing (the ``rooms`` layout builds closed worlds, so they should not happen) get depth 0, the
 ``background`` colour and object id −1.
