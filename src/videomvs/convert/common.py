@@ -29,6 +29,7 @@ import numpy as np
 
 from videomvs.errors import ConfigError, SceneError
 from videomvs.io_utils import write_json_atomic, write_png_atomic, write_text_atomic
+from videomvs.log import logger
 
 MARKER_NAME = "conversion.json"
 PARTIAL_PREFIX = "."
@@ -601,7 +602,7 @@ def select_candidates(candidates: list[Candidate], split_file: Path | None, src:
                           f"(found e.g. {names[:3]})")
     if missing:
         shown = ", ".join(missing[:5]) + (" ..." if len(missing) > 5 else "")
-        print(f"warning: {len(missing)} scene(s) listed in {split_file} are not in {src}: {shown}")
+        logger.warning(f"warning: {len(missing)} scene(s) listed in {split_file} are not in {src}: {shown}")
     return chosen
 
 

@@ -176,8 +176,7 @@ class PairNet(nn.Module):
         K_full_b33: torch.Tensor,
     ) -> torch.Tensor:
         """Cost volume (B, D, H/2, W/2) from half-resolution features; ``K_full_b33`` is at full resolution."""
-        K_half = K_full_b33.clone()
-        K_half[:, 0:2, :] = K_half[:, 0:2, :] / 2.0
+        K_half = geometry.scale_intrinsics(K_full_b33, 0.5, 0.5)
         return geometry.cost_volume(
             ref_half, list(src_halves), world_T_ref, list(world_T_srcs), K_half, self.depth_planes(K_half),
             official_grid=self.arch.official_grid,
@@ -304,9 +303,8 @@ class FusionNet(PairNet):
             ``(warp_depth_half (B, 1, H/2, W/2), warp_depth (B, 1, H/32, W/32))``.
         """
         height, width = image_hw
-        K_half = K_full_b33.clone()
-        K_half[:, 0:2, :] = K_half[:, 0:2, :] / 2.0
-        cur_T_prev = torch.bmm(torch.inverse(world_T_cur), state.world_T_cam)
+        K_half = geometry.scale_intrinsics(K_full_b33, 0.5, 0.5)
+        cur_T_prev = geometry.relative_pose(world_T_cur, state.world_T_cam)
         half = geometry.project_depth_zbuffer(
             state.depth_b1hw, K_full_b33, K_half, cur_T_prev, height // 2, width // 2, keep=self.arch.zbuffer_keep
         )
@@ -317,9 +315,8 @@ class FusionNet(PairNet):
         K_full_b33: torch.Tensor,
     ) -> torch.Tensor:
         """Warp the previous hidden state into the current view with the 1/32 depth hypothesis (zero where ≤ 0.01)."""
-        K_lstm = K_full_b33.clone()
-        K_lstm[:, 0:2, :] = K_lstm[:, 0:2, :] / 32.0
-        prev_T_cur = torch.bmm(torch.inverse(world_T_prev), world_T_cur)
+        K_lstm = geometry.scale_intrinsics(K_full_b33, 1.0 / 32.0, 1.0 / 32.0)
+        prev_T_cur = geometry.relative_pose(world_T_prev, world_T_cur)
         return geometry.inverse_warp(hidden, warp_depth, prev_T_cur, K_lstm, min_depth=0.01)
 
     def fuse(

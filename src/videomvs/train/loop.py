@@ -25,7 +25,6 @@ import json
 import math
 import os
 import signal
-import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,6 +34,7 @@ import numpy as np
 import torch
 
 from videomvs.errors import ConfigError, MissingDependencyError, VideomvsError
+from videomvs.log import logger
 from videomvs.io_utils import write_json_atomic, write_text_atomic
 from videomvs.models import PairNet, build_network
 from videomvs.train import checkpoint as ckpt_io
@@ -551,7 +551,7 @@ class _StopFlag:
 
 def _log(msg: str, dist_info: DistInfo) -> None:
     if dist_info.is_main:
-        print(msg, file=sys.stderr, flush=True)
+        logger.info(msg)
 
 
 def train(cfg: AnyTrainConfig) -> Path:

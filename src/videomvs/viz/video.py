@@ -79,13 +79,15 @@ class Mp4Writer:
         elif size != self.size_wh:
             raise ValueError(f"frame {self.n_frames} is {size[0]}×{size[1]}, but the video is "
                              f"{self.size_wh[0]}×{self.size_wh[1]}")
-        assert self._writer is not None, "use Mp4Writer as a context manager"
+        if self._writer is None:
+            raise RuntimeError("Mp4Writer.append needs the writer opened: use it as a context manager (with ...)")
         self._writer.append_data(np.ascontiguousarray(frame))
         self.n_frames += 1
 
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
                  tb: TracebackType | None) -> None:
-        assert self._writer is not None and self._ctx is not None
+        if self._writer is None or self._ctx is None:
+            raise RuntimeError("Mp4Writer was not entered as a context manager")
         try:
             self._writer.close()
         except Exception:
