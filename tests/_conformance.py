@@ -17,8 +17,16 @@ HOLOLENS = SHARED / "data" / "hololens-000"
 VIDEOMVS = [sys.executable, "-m", "videomvs.cli"]
 
 
+def _require_shared() -> None:
+    """Skip (or, under VIDEOMVS_REQUIRE_SHARED=1, fail) a test that reaches for ../shared when it is absent."""
+    from conftest import require_shared
+
+    require_shared()
+
+
 def build_official_weights(out: Path) -> dict[str, Path]:
     """Official-format folders from the fixture recipe, converted with ``videomvs import-official``."""
+    _require_shared()
     subprocess.run([sys.executable, str(FIXTURE / "make_weights.py"), str(out)], check=True, capture_output=True)
     files = {}
     for network in ("fusion", "pair"):
@@ -33,6 +41,7 @@ def build_official_weights(out: Path) -> dict[str, Path]:
 
 @lru_cache(maxsize=None)
 def fixture(name: str) -> dict[str, np.ndarray]:
+    _require_shared()
     with np.load(FIXTURE / name) as data:
         return {k: data[k] for k in data.files}
 
@@ -40,6 +49,7 @@ def fixture(name: str) -> dict[str, np.ndarray]:
 @lru_cache(maxsize=1)
 def hololens_inputs():
     """(preprocessor, image paths, float64 poses) of the HoloLens scene's first 21 frames."""
+    _require_shared()
     from videomvs.data.preprocess import Preprocessor
     from videomvs.data.scene import load_scene
 

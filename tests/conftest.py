@@ -1,7 +1,14 @@
-"""Shared fixtures: the shared read-only data folder, the HoloLens scene, and a tiny-scene writer."""
+"""Shared fixtures: the shared read-only data folder, the HoloLens scene, and a tiny-scene writer.
+
+Tests that read ``../shared`` (beside the checkout) carry the ``shared`` marker: explicitly, or because they use
+the ``shared_dir`` / ``hololens_dir`` fixtures. Without ``../shared`` they are skipped with a reason naming the
+folder, and everything else still runs. With ``VIDEOMVS_REQUIRE_SHARED=1`` (what CI sets, ``.ci/run``) such a
+test fails instead of being skipped, so that CI cannot pass with the conformance tests silently left out.
+"""
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Callable, Sequence
 
@@ -9,6 +16,46 @@ import numpy as np
 import pytest
 
 SHARED_DIR = Path(__file__).resolve().parents[1].parent / "shared"
+REQUIRE_SHARED_ENV = "VIDEOMVS_REQUIRE_SHARED"
+SHARED_SKIP_REASON = f"needs the shared data folder {SHARED_DIR} (absent; see README, Development)"
+_SHARED_FIXTURES = frozenset({"shared_dir", "hololens_dir"})
+
+
+def shared_required() -> bool:
+    """Whether ``VIDEOMVS_REQUIRE_SHARED`` asks that no test is skipped for a missing ``../shared``."""
+    return os.environ.get(REQUIRE_SHARED_ENV, "").strip().lower() not in ("", "0", "false", "no")
+
+
+def require_shared() -> None:
+    """Skip the calling test when ``../shared`` is absent (fail instead under ``VIDEOMVS_REQUIRE_SHARED=1``)."""
+    if SHARED_DIR.is_dir():
+        return
+    if shared_required():
+        pytest.fail(f"{SHARED_SKIP_REASON}, and {REQUIRE_SHARED_ENV}=1 requires it", pytrace=False)
+    pytest.skip(SHARED_SKIP_REASON)
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    for item in items:
+        if _SHARED_FIXTURES & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.shared)
+
+
+def pytest_runtest_setup(item: pytest.Item) -> None:
+    if item.get_closest_marker("shared") is not None:
+        require_shared()
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo):
+    """Under ``VIDEOMVS_REQUIRE_SHARED=1`` any skip whose reason names the shared folder becomes a failure."""
+    outcome = yield
+    report = outcome.get_result()
+    if report.skipped and shared_required() and not hasattr(report, "wasxfail"):
+        reason = str(report.longrepr[2] if isinstance(report.longrepr, tuple) else report.longrepr)
+        if str(SHARED_DIR) in reason or "../shared" in reason:
+            report.outcome = "failed"
+            report.longrepr = f"skipped for a missing shared folder, but {REQUIRE_SHARED_ENV}=1: {reason}"
 
 TINY_W, TINY_H = 16, 12
 TINY_K = np.array([[20.0, 0.0, 7.5], [0.0, 21.0, 5.5], [0.0, 0.0, 1.0]])
@@ -16,8 +63,8 @@ TINY_K = np.array([[20.0, 0.0, 7.5], [0.0, 21.0, 5.5], [0.0, 0.0, 1.0]])
 
 @pytest.fixture(scope="session")
 def shared_dir() -> Path:
-    """``../shared`` beside the repository root (read-only data and conformance fixtures)."""
-    assert SHARED_DIR.is_dir(), f"shared data folder {SHARED_DIR} is missing"
+    """``../shared`` beside the repository root (read-only data and conformance fixtures); skips without it."""
+    require_shared()
     return SHARED_DIR
 
 

@@ -352,6 +352,7 @@ def _load_make_weights():
     return module
 
 
+@pytest.mark.shared
 def test_default_is_variant_5_and_reproduces_the_official_cell():
     cfg = ArchConfig()
     assert (cfg.fusion, cfg.cell, cfg.lstm_variant) == ("warped", "lstm", 5)

@@ -77,6 +77,8 @@ def _hololens_frames(n: int):
     return scene, [(scene.image(i), scene.world_T_cam[i]) for i in range(n)]
 
 
+@pytest.mark.shared
+@pytest.mark.slow
 def test_bundled_fusion_bf16_close_to_float32_on_hololens():
     scene, frames = _hololens_frames(40)
     model = load_weights(bundled_weights("fusion"))
@@ -98,6 +100,8 @@ def official(tmp_path_factory):
     return build_official_weights(tmp_path_factory.mktemp("official-bf16"))
 
 
+@pytest.mark.shared
+@pytest.mark.slow
 def test_paper_networks_bf16_no_worse_than_a_plain_cast(official):
     """The conformance recipe weights (paper networks, untrained and numerically sensitive: a plain bf16 cast moves
     their depth by ~20 % median) on the fixture's keyframes: the prepared bf16 network is no worse than the plain
@@ -117,6 +121,8 @@ def test_paper_networks_bf16_no_worse_than_a_plain_cast(official):
         assert np.median(fast) <= 1.1 * np.median(naive), network
 
 
+@pytest.mark.shared
+@pytest.mark.slow
 def test_predict_bfloat16_end_to_end(tmp_path):
     out = tmp_path / "bf16"
     proc = subprocess.run(VIDEOMVS + ["predict", str(HOLOLENS), "--out", str(out), "--max-frames", "30",

@@ -28,6 +28,8 @@ from videomvs.weights import load_weights, read_metadata
 
 SCALES = ["one_sixteen", "one_eight", "quarter", "half"]  # DepthOutput.depths[0..3]
 
+pytestmark = pytest.mark.shared  # every test reads ../shared/conformance (and the HoloLens scene)
+
 
 @pytest.fixture(scope="module")
 def weights(tmp_path_factory):
@@ -91,6 +93,7 @@ def test_real_official_fpn_file(file, prefix, sha_key):
     assert compared >= 3
 
 
+@pytest.mark.slow
 def test_pairnet_every_prediction(pairnet):
     ref = fixture("pairnet_hololens.npz")
     assert len(ref["keyframe_index"]) == 12
@@ -111,6 +114,7 @@ def test_pairnet_every_prediction(pairnet):
                 assert max_abs_rel_to_max(feats, ref["feature_half_0"]) <= 1e-3
 
 
+@pytest.mark.slow
 def test_fusionnet_stepwise_every_prediction(fusionnet):
     """Step-wise protocol: each step starts from the fixture's previous depth, pose, hidden and cell."""
     ref = fixture("fusionnet_hololens.npz")
@@ -149,6 +153,7 @@ def test_fusionnet_stepwise_every_prediction(fusionnet):
                 assert np.abs(image[0].numpy() - ref["image_1"]).max() <= 1e-5
 
 
+@pytest.mark.slow
 def test_fusionnet_end_to_end_float64(weights):
     """Free-running float64 over all 12 predictions against the official float64 run (max r ≤ 1e-5)."""
     model = load_weights(weights["fusion"], dtype=torch.float64)

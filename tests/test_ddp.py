@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 import torch
 
 from videomvs.train import checkpoint as ckpt_io
@@ -23,6 +24,7 @@ def _write_data(root: Path) -> Path:
     return split
 
 
+@pytest.mark.slow
 def test_two_process_ddp_replicas_stay_identical(tmp_path: Path) -> None:
     split = _write_data(tmp_path)
     run = tmp_path / "run"

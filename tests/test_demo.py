@@ -7,6 +7,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 from videomvs.weights import BUNDLED_DIR, bundled_weights, read_metadata
 
@@ -23,6 +24,7 @@ def test_bundled_weights_are_small_and_documented():
         assert "note" in prov and "step" in prov
 
 
+@pytest.mark.slow
 def test_demo_writes_everything(tmp_path):
     out = tmp_path / "demo"
     proc = subprocess.run(

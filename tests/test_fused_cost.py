@@ -148,6 +148,7 @@ def test_bad_shapes_are_named():
         fused_cost_volume(ref, srcs, world_T_ref, world_T_srcs[:1], K, depths)
 
 
+@pytest.mark.shared
 def test_hololens_features_equal_reference():
     """Real features: the bundled pair network's FPN features of HoloLens frames, the scene's poses and K."""
     from _conformance import fixture, image_tensor, pose_tensor

@@ -38,6 +38,8 @@ def _check_choices(pred, ref):
     np.testing.assert_array_equal(pred["world_T_cam"].astype(np.float32), ref["keyframe_pose"])
 
 
+@pytest.mark.shared
+@pytest.mark.slow
 def test_predict_pair_float32_equals_official(weights, tmp_path):
     out = tmp_path / "pair"
     proc = _predict([HOLOLENS, "--out", out, "--weights", weights["pair"], "--max-frames", 21])
@@ -64,6 +66,8 @@ def test_predict_pair_float32_equals_official(weights, tmp_path):
     assert config["network_resolved"] == "pair" and config["measurement_frames"] == 2
 
 
+@pytest.mark.shared
+@pytest.mark.slow
 def test_predict_fusion_float64_end_to_end(weights, tmp_path):
     out = tmp_path / "fusion64"
     _predict([HOLOLENS, "--out", out, "--weights", weights["fusion"], "--max-frames", 21, "--dtype", "float64"])
@@ -76,6 +80,7 @@ def test_predict_fusion_float64_end_to_end(weights, tmp_path):
         assert r.max() <= 1e-5, f"prediction {p}: max r {r.max():.3g}"
 
 
+@pytest.mark.shared
 def test_predict_fusion_float32_first_prediction(weights, tmp_path):
     out = tmp_path / "fusion32"
     _predict([HOLOLENS, "--out", out, "--weights", weights["fusion"], "--max-frames", 8])
@@ -86,6 +91,8 @@ def test_predict_fusion_float32_first_prediction(weights, tmp_path):
     assert r.max() <= 1e-2 and np.median(r) <= 3e-4
 
 
+@pytest.mark.shared
+@pytest.mark.slow
 def test_predict_bulk_mode_with_official_index_file(weights, tmp_path):
     index = tmp_path / "index.txt"
     official = (HOLOLENS / "indices" / "keyframe+hololens-dataset+000+nmeas+2").read_text().splitlines()
@@ -99,6 +106,7 @@ def test_predict_bulk_mode_with_official_index_file(weights, tmp_path):
         assert rel_error(pred["depth"][p], ref["depth"][p]).max() <= 1e-2
 
 
+@pytest.mark.shared
 def test_predict_rejects_bad_input_before_writing(weights, tmp_path):
     out = tmp_path / "never"
     bad_index = tmp_path / "bad.txt"
@@ -116,6 +124,7 @@ def test_predict_rejects_bad_input_before_writing(weights, tmp_path):
     assert not out.exists()
 
 
+@pytest.mark.shared
 def test_crop_predictions_are_scored_on_the_cropped_region(tmp_path):
     import torch
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import shutil
 import subprocess
 import sys
@@ -171,6 +172,32 @@ def _truncated_jpeg(root: Path) -> None:
     (root / "images" / "00001.jpg").write_bytes(data[: len(data) - 40])
 
 
+def _noise_jpeg() -> bytes:
+    noise = np.random.default_rng(1).integers(0, 256, size=(TINY_H, TINY_W, 3), dtype=np.uint8)
+    return _encode(noise, ".jpg")  # noise: the entropy-coded scan is long enough to damage
+
+
+def _jpeg_with_garbage_inside(root: Path) -> None:
+    """Bytes inserted in the middle of the scan: the file still ends with its end-of-image marker."""
+    (root / "images" / "00001.png").unlink()
+    data = _noise_jpeg()
+    middle = (data.rfind(b"\xff\xda") + len(data)) // 2
+    garbage = np.random.default_rng(2).integers(0, 255, 48, dtype=np.uint8).tobytes().replace(b"\xff", b"\x00")
+    (root / "images" / "00001.jpg").write_bytes(data[:middle] + garbage + data[middle:])
+
+
+def _jpeg_cut_and_closed(root: Path) -> None:
+    """A truncated JPEG with an end-of-image marker appended (what some broken writers leave behind)."""
+    (root / "images" / "00001.png").unlink()
+    data = _noise_jpeg()
+    (root / "images" / "00001.jpg").write_bytes(data[: len(data) - 40] + b"\xff\xd9")
+
+
+def _rename_image(root: Path, old: str, new: str) -> None:
+    (root / "images" / old).rename(root / "images" / new)
+    (root / "depth" / (Path(old).stem + ".png")).rename(root / "depth" / (Path(new).stem + ".png"))
+
+
 MALFORMED: dict[str, tuple[Callable[[Path], None], tuple[str, ...]]] = {
     "scene_missing": (lambda r: shutil.rmtree(r), ("scene folder does not exist",)),
     "images_dir_missing": (lambda r: shutil.rmtree(r / "images"), ("images", "missing images/ folder")),
@@ -187,6 +214,21 @@ MALFORMED: dict[str, tuple[Callable[[Path], None], tuple[str, ...]]] = {
         ("images/00001.png", "not a readable image"),
     ),
     "image_jpeg_truncated": (_truncated_jpeg, ("images/00001.jpg", "truncated JPEG")),
+    "image_jpeg_garbage_inside": (_jpeg_with_garbage_inside, ("images/00001.jpg", "corrupt JPEG", "extraneous bytes")),
+    "image_jpeg_cut_and_closed": (_jpeg_cut_and_closed, ("images/00001.jpg", "corrupt JPEG", "premature end")),
+    "image_name_with_space": (
+        lambda r: _rename_image(r, "00002.png", "00002 copy.png"),
+        ("images", "'00002 copy.png'", "whitespace"),
+    ),
+    "image_name_with_newline": (
+        lambda r: _rename_image(r, "00001.png", "0000\n1.png"),
+        ("images", "'0000\\n1.png'", "whitespace"),
+    ),
+    "image_name_with_tab": (lambda r: _rename_image(r, "00003.png", "0000\t3.png"), ("images", "whitespace")),
+    "image_name_with_trailing_newline": (
+        lambda r: (r / "images" / "00003.png").rename(r / "images" / "00003.png\n"),
+        ("images", "'00003.png\\n'", "whitespace"),
+    ),
     "image_size_differs": (
         lambda r: (r / "images" / "00003.png").write_bytes(_encode(np.zeros((10, TINY_W, 3), np.uint8))),
         ("images/00003.png", "16×10", "one size"),
@@ -248,7 +290,7 @@ def test_malformed_scene_cli_fails_cleanly(scene_factory, tmp_path, defect):
     out_dir.mkdir()
     out = out_dir / "index.txt"
     proc = subprocess.run(
-        [str(VIDEOMVS), "keyframes", str(root), "--measurement-frames", "2", "--out", str(out)],
+        [str(VIDEOMVS), "keyframes", str(root), "--measurement-frames", "2", "--out", str(out), "--check-images"],
         capture_output=True,
         text=True,
         timeout=120,
@@ -256,6 +298,7 @@ def test_malformed_scene_cli_fails_cleanly(scene_factory, tmp_path, defect):
     assert proc.returncode == 2, proc.stderr
     assert "Traceback" not in proc.stderr + proc.stdout
     assert expected[0] in proc.stderr
+    assert "Corrupt JPEG data" not in proc.stderr.replace("libjpeg: Corrupt JPEG data", "")  # no raw libjpeg line
     assert not out.exists()
     assert list(out_dir.iterdir()) == []  # no temporary files left behind
 
@@ -272,3 +315,50 @@ def test_cli_on_valid_tiny_scene_writes_the_index(scene_factory, tmp_path):
     assert proc.returncode == 0, proc.stderr
     # 0.12 m per frame: every frame after the first is a keyframe; the best baseline is the nearest to 0.15 m
     assert out.read_text() == "00001.png 00000.png\n00002.png 00001.png 00000.png\n00003.png 00002.png 00001.png\n"
+
+
+def test_keyframes_decodes_every_image_only_with_check_images(scene_factory, tmp_path):
+    """The index needs only the poses and names: a damaged later image is found only with --check-images."""
+    root = scene_factory(n=4)
+    _truncate(root / "images" / "00002.png")
+    out = tmp_path / "index.txt"
+    command = [str(VIDEOMVS), "keyframes", str(root), "--out", str(out)]
+    proc = subprocess.run(command, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert out.read_text().startswith("00001.png 00000.png\n")
+    out.unlink()
+    proc = subprocess.run(command + ["--check-images"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "images/00002.png" in proc.stderr and "truncated PNG" in proc.stderr
+    assert not out.exists()
+
+
+def test_a_valid_jpeg_is_read_and_libjpeg_stays_quiet(tmp_path, capfd):
+    path = tmp_path / "x.jpg"
+    path.write_bytes(_noise_jpeg())
+    assert read_image_rgb(path).shape == (TINY_H, TINY_W, 3)
+    captured = capfd.readouterr()
+    assert captured.err == "" and captured.out == ""
+
+
+def test_corrupt_jpeg_is_refused_when_read_later_too(scene_factory):
+    """With check_files=False the corrupt JPEG is found when its frame is read (no silent garbled image)."""
+    root = scene_factory(n=4)
+    _jpeg_with_garbage_inside(root)
+    scene = load_scene(root, check_files=False)
+    assert scene.image(0).shape == (TINY_H, TINY_W, 3)
+    with pytest.raises(SceneError, match=r"00001\.jpg: corrupt JPEG"):
+        scene.image(1)
+
+
+class _Terminal(io.StringIO):
+    def isatty(self) -> bool:
+        return True
+
+
+@pytest.mark.parametrize("progress", [True, False])
+def test_file_checks_show_progress_on_a_terminal_unless_disabled(scene_factory, monkeypatch, progress):
+    root = scene_factory(n=4)
+    terminal = _Terminal()
+    monkeypatch.setattr(sys, "stderr", terminal)
+    load_scene(root, progress=progress)
+    assert ("checking scene files" in terminal.getvalue()) is progress

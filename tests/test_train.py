@@ -443,6 +443,7 @@ def _pair_cmd(run: Path, root: Path, steps: int) -> list[str]:
             "--keep-checkpoints", "2", "--preview-every", "0"]
 
 
+@pytest.mark.slow
 def test_pair_resume_after_sigkill_is_bit_exact(synth_root: Path, tmp_path: Path) -> None:
     steps = 6
     env = {**os.environ, "OMP_NUM_THREADS": "1"}

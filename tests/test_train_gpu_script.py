@@ -74,6 +74,7 @@ def _script(out: Path, *extra: str) -> subprocess.CompletedProcess:
     return subprocess.run(cmd, capture_output=True, text=True, env={"OMP_NUM_THREADS": "1", "PATH": ""})
 
 
+@pytest.mark.slow
 def test_train_gpu_script_trains_both_networks_and_exports_fp16(tmp_path: Path) -> None:
     from videomvs.weights import load_weights, read_metadata
 
@@ -106,6 +107,7 @@ def test_train_gpu_script_trains_both_networks_and_exports_fp16(tmp_path: Path) 
     assert (out / "report.json").read_bytes() == before
 
 
+@pytest.mark.slow
 def test_train_gpu_script_time_budget_and_missing_cuda(tmp_path: Path) -> None:
     done = _script(tmp_path / "timed", "--minutes", "0.02")
     assert done.returncode == 0, done.stderr

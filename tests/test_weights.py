@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import subprocess
 from collections import OrderedDict
+from functools import lru_cache
 
 import pytest
 import torch
@@ -15,16 +16,22 @@ from videomvs.models import build_network
 from videomvs.official import OFFICIAL_FILES, import_official, map_official_key, read_official_file
 from videomvs.weights import load_state_dict_strict, load_weights, read_metadata, save_weights
 
-LAYOUT = json.loads((FIXTURE / "official_layout.json").read_text())
 
 
+@lru_cache(maxsize=1)
+def official_layout() -> dict:
+    """The official files' layout (../shared/conformance), read when a test needs it, not at import."""
+    return json.loads((FIXTURE / "official_layout.json").read_text())
+
+
+@pytest.mark.shared
 @pytest.mark.parametrize("network, official", [("fusion", "fusionnet"), ("pair", "pairnet")])
 def test_official_layout_maps_one_to_one(network, official):
     """Every entry of every official file maps onto exactly one project key with the same shape (and vice versa)."""
     model = build_network(network)
     own = {k: tuple(v.shape) for k, v in model.state_dict().items()}
     mapped = {}
-    files = LAYOUT["networks"][official]
+    files = official_layout()["networks"][official]
     assert tuple(files) == OFFICIAL_FILES[network]
     for file_name, info in files.items():
         for key, shape, _dtype in info["entries"]:
@@ -45,9 +52,10 @@ def test_new_torchvision_fpn_names_are_accepted():
         map_official_key("2_encoder", "something.else")
 
 
+@pytest.mark.shared
 def test_real_official_file_reads_with_weights_only():
     state = read_official_file(FIXTURE / "official_fpn" / "1_feature_pyramid")
-    assert set(state) == {k for k, _, _ in LAYOUT["networks"]["fusionnet"]["1_feature_pyramid"]["entries"]}
+    assert set(state) == {k for k, _, _ in official_layout()["networks"]["fusionnet"]["1_feature_pyramid"]["entries"]}
     assert all(v.device.type == "cpu" for v in state.values())
 
 
@@ -122,3 +130,43 @@ def test_importer_refuses_arbitrary_pickles(tmp_path):
     path.write_bytes(pickle.dumps({"layer1.0.weight": Payload()}))
     with pytest.raises(WeightsError, match="weights_only"):
         read_official_file(path)
+
+
+def test_unknown_network_in_metadata_is_a_weights_error(tmp_path):
+    """An unknown ``network`` in a file's metadata: WeightsError naming it (exit 2, no traceback), not ValueError."""
+    from safetensors.torch import load_file, save_file
+
+    from videomvs.commands.predict import resolve_weights
+    from videomvs.online import OnlineDepthPredictor
+
+    torch.manual_seed(0)
+    model = build_network("pair", hyper_channels=4, n_planes=8)
+    path = save_weights(model, tmp_path / "w.safetensors", provenance={"source": "test"})
+    meta = read_metadata(path)
+    bad = tmp_path / "triple.safetensors"
+    save_file(load_file(str(path)), str(bad), metadata={
+        "format": "videomvs-weights/1", "network": "triple", "arch": json.dumps(meta["arch"]),
+        "provenance": json.dumps(meta["provenance"]),
+    })
+    for load in (read_metadata, load_weights, lambda p: resolve_weights(p, None),
+                 lambda p: OnlineDepthPredictor.from_weights(torch.eye(3).numpy(), (64, 64), p)):
+        with pytest.raises(WeightsError, match=r"metadata 'network' is 'triple', expected one of 'pair', 'fusion'"):
+            load(bad)
+    proc = subprocess.run(VIDEOMVS + ["bench", "--weights", str(bad), "--keyframes", "1"], capture_output=True,
+                          text=True)
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr and "'triple'" in proc.stderr, proc.stderr
+
+
+def test_network_input_size_is_the_one_rule():
+    from videomvs.commands import predict
+    from videomvs.weights import default_input_size, describe_weights, network_input_size, resolve_weights
+
+    assert predict.resolve_weights is resolve_weights and predict.describe_weights is describe_weights
+    assert predict.default_input_size is default_input_size
+    assert network_input_size({"provenance": {"input_size": [160, 128]}}) == (160, 128)
+    assert network_input_size({"provenance": {}}) == network_input_size({}) == (320, 256)
+    for bad in ([160], [100, 128], "160x128", [160, -128], [True, 128]):
+        with pytest.raises(WeightsError, match="input_size"):
+            network_input_size({"provenance": {"input_size": bad}})
+    with pytest.raises(WeightsError, match="unknown network 'triple'"):
+        resolve_weights(None, "triple")

@@ -24,8 +24,9 @@ class BenchConfig:
 
     network: Literal["fusion", "pair"] = "fusion"
     """Network to time."""
-    size: str = "320x256"
-    """Network input WIDTHxHEIGHT (the paper's test size by default)."""
+    size: str | None = None
+    """Network input WIDTHxHEIGHT. Default: with --weights the input size stored in the weights' provenance (as
+    `videomvs predict`), else 320x256 (the paper's test size)."""
     measurement_frames: int = 2
     """Measurement frames per keyframe."""
     device: Literal["cpu", "cuda"] = "cpu"
@@ -72,7 +73,7 @@ def run(cfg: BenchConfig) -> int:
     from videomvs.models import build_network
     from videomvs.models.inference import full_dtype, torch_dtype
     from videomvs.online import OnlineDepthPredictor, StageTimes
-    from videomvs.weights import load_weights
+    from videomvs.weights import default_input_size, load_weights, resolve_weights
 
     if cfg.keyframes < 1 or cfg.warmup < 0:
         raise ConfigError("--keyframes must be ≥ 1 and --warmup ≥ 0")
@@ -80,7 +81,8 @@ def run(cfg: BenchConfig) -> int:
         raise ConfigError("--device cuda was requested but torch sees no CUDA device")
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
-    width, height = parse_size(cfg.size)
+    meta = resolve_weights(cfg.weights, cfg.network)[2] if cfg.weights is not None else {}
+    width, height = parse_size(cfg.size or default_input_size(meta))  # the weights' size, as `videomvs predict`
     names = [cfg.dtype] if cfg.dtype is not None else (["float32"] if cfg.json else ["float32", "bfloat16"])
     if cfg.weights is not None:
         # float32 for float32/bfloat16 (bf16 is prepared from float32 weights), float64 for --dtype float64

@@ -23,7 +23,9 @@ class ConvertConfig:
     src: tyro.conf.Positional[Annotated[Path, tyro.conf.arg(metavar="SRC")]]
     """Input: a dataset root, a scene/sequence folder or file (.sens, transforms.json), or a COLMAP project."""
     out: Path
-    """Output folder: dataset formats write OUT/<scene name>, capture formats (colmap, nerfstudio) write OUT."""
+    """Output folder: dataset formats write OUT/<scene name>, capture formats (colmap, nerfstudio) write OUT. It may
+    not be the source folder or contain it (nor --images-dir, --depth-dir, --rendered-depth); one conversion at a
+    time per OUT (lock file .OUT.lock beside it)."""
     frame_skip: int = 1
     """Keep every K-th source frame (frame names keep the source index)."""
     size: str | None = None
@@ -56,10 +58,18 @@ class ConvertConfig:
 
 def run(config: ConvertConfig) -> int:
     """Convert, then re-check every resulting scene with ``load_scene``; returns the exit status."""
-    from videomvs.convert import convert
+    from videomvs.convert import FORMATS, convert
     from videomvs.convert.common import ConvertOptions, parse_size
     from videomvs.data.scene import load_scene
+    from videomvs.errors import ConfigError
+    from videomvs.outputs import output_lock, refuse_overlap
 
+    # the output folder: never the source (or around it), one run at a time; checked before anything is read
+    source = config.src  # a missing one is reported by the converter
+    source_folder = source if source.is_dir() else (source.parent if source.exists() else None)
+    refuse_overlap(config.out, inputs=[source_folder, config.images_dir, config.depth_dir, config.rendered_depth])
+    if config.out.exists() and not config.out.is_dir():
+        raise ConfigError(f"--out {config.out} is an existing file; expected a folder")
     options = ConvertOptions(
         frame_skip=config.frame_skip,
         size=parse_size(config.size) if config.size is not None else None,
@@ -76,10 +86,31 @@ def run(config: ConvertConfig) -> int:
         images_dir=config.images_dir,
         half_pixel=config.half_pixel,
     )
-    results = convert(config.format, config.src, config.out, options)
+    with output_lock(config.out):
+        _remove_stale_partials(config.out, multi=FORMATS[config.format][1])
+        results = convert(config.format, config.src, config.out, options)
     for r in results:
         if r.status == "skipped":  # converted scenes were fully validated before their rename
             load_scene(r.path, check_files=False)
     n_conv = sum(r.status == "converted" for r in results)
     print(f"done: {n_conv} scene(s) converted, {len(results) - n_conv} already complete, in {config.out}")
     return 0
+
+
+def _remove_stale_partials(out: Path, multi: bool) -> None:
+    """Remove the temporary scene folders (``.NAME.partial``, and ``.NAME.old`` of an ``--overwrite``) a killed
+    conversion into ``out`` left behind; called holding the lock of ``out``, so no live conversion owns them."""
+    import shutil
+
+    from videomvs.convert.common import MARKER_NAME, PARTIAL_PREFIX, PARTIAL_SUFFIX
+
+    if multi:
+        candidates = list(out.iterdir()) if out.is_dir() else []
+    else:
+        candidates = [out.parent / f"{PARTIAL_PREFIX}{out.name}{suffix}" for suffix in (PARTIAL_SUFFIX, ".old")]
+    for path in candidates:
+        name = path.name
+        if not (name.startswith(PARTIAL_PREFIX) and path.is_dir() and not path.is_symlink()):
+            continue
+        if name.endswith(PARTIAL_SUFFIX) or (name.endswith(".old") and (path / MARKER_NAME).is_file()):
+            shutil.rmtree(path, ignore_errors=True)

@@ -57,6 +57,9 @@ class DemoConfig:
     """CPU threads for torch."""
     progress: bool = True
     """Show progress bars."""
+    overwrite: bool = False
+    """Let predict, video and fuse replace outputs under --out that they did not write (e.g. a demo folder made by an
+    older version); without it such files are refused."""
 
 
 def demo_world(world: str) -> str:
@@ -75,14 +78,10 @@ def demo_world(world: str) -> str:
 
 def ensure_scene(cfg: DemoConfig) -> Path:
     """The cached synthetic scene for ``cfg`` (generated once)."""
-    from videomvs.commands.predict import parse_size
+    from videomvs.config_utils import parse_network_size
     from videomvs.synthetic import SyntheticConfig, write_scene
 
-    try:
-        width, height = (int(v) for v in cfg.size.lower().split("x"))
-    except ValueError:
-        raise ConfigError(f"--size must look like WIDTHxHEIGHT, got {cfg.size!r}") from None
-    parse_size(cfg.size)
+    width, height = parse_network_size(cfg.size)
     synth = SyntheticConfig(seed=cfg.seed, world=demo_world(cfg.world), n_frames=cfg.frames, width=width,
                             height=height)
     key = hashlib.sha256(json.dumps(asdict(synth), sort_keys=True).encode()).hexdigest()[:12]
@@ -117,6 +116,7 @@ def run(cfg: DemoConfig) -> int:
         scene=scene_dir, out=pred_dir, weights=cfg.weights, network=cfg.network, size=cfg.network_size,
         threads=cfg.threads,
         rerun=(out / "recording.rrd") if cfg.rerun else None, rerun_recording_id=recording_id, progress=cfg.progress,
+        overwrite=cfg.overwrite,
     ))
     written = [pred_dir / "predictions.npz", pred_dir / "depth", pred_dir / "preview", pred_dir / "metrics.json"]
     if cfg.rerun:
@@ -146,7 +146,8 @@ def run(cfg: DemoConfig) -> int:
         from videomvs.commands.video import VideoConfig
         from videomvs.commands.video import run as run_video
 
-        run_video(VideoConfig(pred_dir=pred_dir, scene=scene_dir, out=out / "video.mp4", depth_max=6.0))
+        run_video(VideoConfig(pred_dir=pred_dir, scene=scene_dir, out=out / "video.mp4", depth_max=6.0,
+                              overwrite=cfg.overwrite, progress=cfg.progress))
         written.append(out / "video.mp4")
 
     if cfg.reconstruction:
@@ -155,9 +156,10 @@ def run(cfg: DemoConfig) -> int:
         from videomvs.recon.mesh_metrics import evaluate_mesh_files, format_metrics_table
 
         run_fuse(FuseConfig(pred_dir=pred_dir, scene=scene_dir, out=out / "mesh", max_depth=6.0,
-                            rerun=(out / "mesh.rrd") if cfg.rerun else None, rerun_recording_id=recording_id))
+                            rerun=(out / "mesh.rrd") if cfg.rerun else None, rerun_recording_id=recording_id,
+                            overwrite=cfg.overwrite, progress=cfg.progress))
         run_fuse(FuseConfig(pred_dir=pred_dir, scene=scene_dir, out=out / "mesh_gt", max_depth=6.0,
-                            ground_truth=True, preview=True))
+                            ground_truth=True, preview=True, overwrite=cfg.overwrite, progress=cfg.progress))
         metrics = evaluate_mesh_files(out / "mesh" / "mesh.ply", out / "mesh_gt" / "mesh.ply")
         write_json_atomic(out / "mesh_metrics.json", metrics.as_dict())
         print("mesh metrics of the predicted mesh against the ground-truth fusion (same frames):")

@@ -42,8 +42,9 @@ class EvaluateSuiteConfig:
     """Prediction cache folder (default: OUT/cache)."""
     max_frames: int | None = None
     """Only use the first N frames of every scene."""
-    size: str = "320x256"
-    """Network input WIDTHxHEIGHT (multiples of 32)."""
+    size: str | None = None
+    """Network input WIDTHxHEIGHT (multiples of 32). Default: the input size stored in the weights' provenance
+    (as `videomvs predict`), else 320x256."""
     crop: bool = False
     """Centre-crop images to the network aspect ratio before resizing."""
     device: Literal["cpu", "cuda"] = "cpu"
@@ -67,11 +68,13 @@ class EvaluateSuiteConfig:
 
 
 def run(cfg: EvaluateSuiteConfig) -> int:
-    from videomvs.commands.predict import describe_weights, parse_size, resolve_weights
+    from videomvs.commands.predict import parse_size
     from videomvs.errors import ConfigError
     from videomvs.suite import Setting, SuiteOptions, run_suite
+    from videomvs.weights import default_input_size, describe_weights, resolve_weights
 
-    size = parse_size(cfg.size)
+    if cfg.size is not None:
+        parse_size(cfg.size)
     if not cfg.measurement_frames:
         raise ConfigError("--measurement-frames needs at least one value")
     if not cfg.keyframes:
@@ -90,6 +93,7 @@ def run(cfg: EvaluateSuiteConfig) -> int:
         raise ConfigError("--device cuda was requested but torch sees no CUDA device")
     settings = [Setting(k, n) for k in dict.fromkeys(cfg.keyframes) for n in dict.fromkeys(cfg.measurement_frames)]
     weights_path, network, meta = resolve_weights(cfg.weights, cfg.network)
+    size = parse_size(cfg.size or default_input_size(meta))
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     print(f"weights: {describe_weights(weights_path, meta)}")

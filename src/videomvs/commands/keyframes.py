@@ -31,8 +31,11 @@ class KeyframesConfig:
     """Ideal baseline in metres between reference and measurement frames."""
     optimal_r: float = 0.0
     """Ideal rotation measure between reference and measurement frames."""
-    check_files: bool = True
-    """Decode every image and depth file up front (catches truncated or corrupt files)."""
+    check_images: bool = False
+    """Also decode every image and depth file up front, catching truncated or corrupt files (373 HoloLens frames:
+    about 5 s instead of 0.8 s). Without it the index needs only the poses and names (and the first image)."""
+    progress: bool = True
+    """Show a progress bar while --check-images decodes the files (on a terminal)."""
 
 
 def run(cfg: KeyframesConfig) -> int:
@@ -47,7 +50,7 @@ def run(cfg: KeyframesConfig) -> int:
         raise ConfigError(f"--buffer-size must be at least 2, got {cfg.buffer_size}")
     if cfg.out.exists() and cfg.out.is_dir():
         raise ConfigError(f"--out {cfg.out} is a folder; expected a file name")
-    scene = load_scene(cfg.scene, check_files=cfg.check_files)
+    scene = load_scene(cfg.scene, check_files=cfg.check_images, progress=cfg.progress)
     lines = keyframe_lines(
         scene,
         cfg.measurement_frames,

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -10,7 +9,9 @@ from typing import Annotated, Literal
 
 import tyro
 
-from videomvs.errors import ConfigError, WeightsError
+from videomvs.config_utils import parse_network_size as parse_size  # bench and evaluate-suite import it from here
+from videomvs.errors import ConfigError
+from videomvs.weights import default_input_size, describe_weights, resolve_weights  # noqa: F401 (re-exported)
 
 PREVIEW_RANGE_M = (0.25, 5.0)
 """Fixed colour range of the preview PNGs (turbo colour map), metres."""
@@ -23,12 +24,18 @@ class PredictConfig:
     Writes DIR/predictions.npz (names, depth P×H×W at network resolution, K, world_T_cam), DIR/depth/NAME.png (uint16
     mm at the original resolution), DIR/preview/NAME.png (turbo, 0.25–5 m), DIR/keyframes.txt (the index lines used),
     DIR/config.json, and, when the scene has ground truth, DIR/metrics.json and a printed table.
+
+    Everything is written into a temporary folder beside DIR and swapped in only when the run succeeded: an
+    interrupted or failed run leaves DIR as it was, and a new run replaces the outputs of the previous one as a
+    whole (other files in DIR are kept). DIR may not be the scene, contain it, or lie in its images/ or depth/; a
+    second run into the same DIR fails at once (lock file .DIR.lock beside it). A run that predicts no keyframe, or a
+    depth that is not finite and positive, is an error (exit 2) and writes nothing.
     """
 
     scene: tyro.conf.Positional[Annotated[Path, tyro.conf.arg(metavar="SCENE")]]
     """Scene folder (images/, poses.txt, K.txt, optional depth/)."""
     out: Path
-    """Output folder."""
+    """Output folder (created; replaced as a whole by each run, see above)."""
     weights: Path | None = None
     """Weights file (.safetensors). Default: the bundled weights of --network."""
     network: Literal["fusion", "pair"] | None = None
@@ -63,71 +70,59 @@ class PredictConfig:
     """Recording id of the .rrd (files with one id, e.g. this and `fuse --rerun`, open as one recording)."""
     progress: bool = True
     """Show a progress bar."""
+    overwrite: bool = False
+    """Write into a non-empty --out that no earlier ``videomvs predict`` wrote (it has no .videomvs-predict.json):
+    files named like predict's outputs are replaced, other files are kept. Without it such a folder is refused."""
 
 
-def parse_size(text: str) -> tuple[int, int]:
-    """``"320x256"`` → (320, 256); sizes must be positive multiples of 32."""
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise ConfigError(f"--size must look like WIDTHxHEIGHT (e.g. 320x256), got {text!r}") from None
-    if w <= 0 or h <= 0 or w % 32 or h % 32:
-        raise ConfigError(f"--size {text}: width and height must be positive multiples of 32")
-    return w, h
+PREDICT_OUTPUTS = ("predictions.npz", "depth", "preview", "keyframes.txt", "config.json", "metrics.json")
+"""Top-level names ``videomvs predict`` writes into --out (replaced as a whole by each run)."""
 
-
-def resolve_weights(weights: Path | None, network: str | None) -> tuple[Path, str, dict]:
-    """Pick the weights file (explicit or bundled), read its metadata, check the network; no model is built."""
-    from videomvs.weights import bundled_weights, read_metadata
-
-    if weights is None:
-        net = network or "fusion"
-        weights = bundled_weights(net)
-        if weights is None:
-            raise WeightsError(f"no bundled {net}net weights in this installation; pass --weights FILE.safetensors")
-    meta = read_metadata(weights)
-    if network is not None and meta["network"] != network:
-        raise WeightsError(f"{weights} holds the {meta['network']!r} network, but --network {network} was given")
-    return Path(weights), meta["network"], meta
-
-
-def default_input_size(meta: dict) -> str:
-    """The network input size recommended by a weights file (``provenance.input_size``), else ``"320x256"``."""
-    size = meta.get("provenance", {}).get("input_size")
-    if isinstance(size, (list, tuple)) and len(size) == 2:
-        return f"{int(size[0])}x{int(size[1])}"
-    return "320x256"
-
-
-def describe_weights(path: Path, meta: dict) -> str:
-    prov = meta.get("provenance", {})
-    source = prov.get("source") or prov.get("description") or "unknown provenance"
-    details = []
-    if "step" in prov:
-        details.append(f"step {prov['step']}" + (f", stage {prov['stage']}" if prov.get("stage") else ""))
-    if prov.get("preset"):
-        details.append(f"preset {prov['preset']}")
-    text = f"{path} ({meta['network']}net; {source}{'; ' + ', '.join(details) if details else ''})"
-    return text + (f"\n  note: {prov['note']}" if prov.get("note") else "")
+_DEPTH_RAW = ".depth.f32"
+"""Per-keyframe network-resolution depth, appended as raw float32 in the temporary folder while predicting."""
+_FRAMES_JSONL = ".frames.jsonl"
+"""Per-keyframe name, pose, indices and metrics, one JSON line each, in the temporary folder while predicting."""
 
 
 def run(cfg: PredictConfig) -> int:
-    import numpy as np
-    import torch
+    from videomvs.outputs import output_folder, refuse_overlap, relative_inside
 
-    from videomvs.data.scene import load_scene
-    from videomvs.models.inference import full_dtype, torch_dtype
-    from videomvs.online import OnlineDepthPredictor, parse_index_lines
-    from videomvs.weights import load_weights
-
-    # 1. everything that can be checked without the model, before any output exists
+    # 1. everything that can be checked without reading anything, before any output exists
     if cfg.size is not None:
         parse_size(cfg.size)
     if cfg.measurement_frames < 1:
         raise ConfigError(f"--measurement-frames must be at least 1, got {cfg.measurement_frames}")
     if cfg.max_frames is not None and cfg.max_frames < 2:
         raise ConfigError(f"--max-frames must be at least 2, got {cfg.max_frames}")
-    scene = load_scene(cfg.scene, check_files=True, max_frames=cfg.max_frames)
+    refuse_overlap(cfg.out, scene=cfg.scene)
+    rerun_in_out = None  # the recording's path relative to --out when it is written inside it
+    if cfg.rerun is not None:
+        refuse_overlap(cfg.rerun, scene=cfg.scene, flag="--rerun")
+        rerun_in_out = relative_inside(cfg.out, cfg.rerun, "--rerun", "recording.rrd")
+
+    # 2. the output folder (refused, locked and checked for writing before the scene or the model is loaded);
+    # everything is written into its temporary folder and swapped in at the end
+    with output_folder(cfg.out, command="predict", overwrite=cfg.overwrite, outputs=PREDICT_OUTPUTS) as tmp:
+        summary = _predict_into(cfg, tmp, tmp / rerun_in_out if rerun_in_out is not None else cfg.rerun)
+    if cfg.rerun is not None:
+        print(f"wrote {cfg.rerun}")
+    print(f"wrote {cfg.out}/predictions.npz, depth/, preview/, keyframes.txt, config.json"
+          + (", metrics.json" if summary["metrics"] else ""))
+    return 0
+
+
+def _predict_into(cfg: PredictConfig, folder: Path, rerun_path: Path | None) -> dict:
+    """Load, predict and write every output into ``folder`` (the temporary folder); returns a summary."""
+    import numpy as np
+    import torch
+
+    from videomvs.data.scene import load_scene
+    from videomvs.errors import SceneError
+    from videomvs.models.inference import full_dtype, torch_dtype
+    from videomvs.online import OnlineDepthPredictor, parse_index_lines, predict_scene
+    from videomvs.weights import load_weights
+
+    scene = load_scene(cfg.scene, check_files=True, max_frames=cfg.max_frames, progress=cfg.progress)
     index_lines = None
     if cfg.keyframes is not None:
         if not cfg.keyframes.is_file():
@@ -142,7 +137,7 @@ def run(cfg: PredictConfig) -> int:
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
 
-    # 2. model
+    # model
     dtype = torch_dtype(cfg.dtype)
     model = load_weights(weights_path, device=cfg.device, dtype=full_dtype(dtype))
     print(f"weights: {describe_weights(weights_path, meta)}")
@@ -150,58 +145,63 @@ def run(cfg: PredictConfig) -> int:
         model, scene.K, scene.image_size, network_size=size, n_measurement=cfg.measurement_frames, crop=cfg.crop,
         device=cfg.device, dtype=dtype,
     )
-    recording = None
-    if cfg.rerun is not None:
-        from videomvs.viz.rerun_log import log_trajectory, open_recording
+    recording = writer = None
+    if rerun_path is not None:
+        from videomvs.viz.rerun_log import log_frame, log_trajectory, open_recording
 
-        recording = open_recording(cfg.rerun, recording_id=cfg.rerun_recording_id)
-        valid = np.isfinite(scene.world_T_cam).all(axis=(1, 2))
-        log_trajectory(recording, scene.world_T_cam[valid])
-
-    # 3. predict, writing per-keyframe files as they come
-    out = cfg.out
-    out.mkdir(parents=True, exist_ok=True)
-    predictions = []
-    used_lines: list[str] = []
-    t0 = time.perf_counter()
+        recording = open_recording(rerun_path, recording_id=cfg.rerun_recording_id)
     try:
-        _predict_all(cfg, scene, predictor, index_lines, recording, out, predictions, used_lines)
+        if recording is not None:
+            valid = np.isfinite(scene.world_T_cam).all(axis=(1, 2))
+            log_trajectory(recording, scene.world_T_cam[valid])
+
+        # predict, writing each keyframe's files as it comes (nothing is kept in memory but small per-frame data)
+        writer = PredictionWriter(folder, scene, predictor, n_measurement=cfg.measurement_frames,
+                                  max_depth=cfg.max_depth)
+        t0 = time.perf_counter()
+        for pred in predict_scene(predictor, scene, index_lines=index_lines, max_frames=cfg.max_frames,
+                                  progress=cfg.progress):
+            writer.add(pred)
+            if recording is not None:
+                gt = scene.depth(pred.index) if scene.has_depth else None
+                log_frame(recording, pred.index, pred.name or "", scene.image(pred.index), pred.depth_hw,
+                          predictor.network_K, pred.world_T_cam, gt_depth_hw=gt)
+        elapsed = time.perf_counter() - t0
+        if writer.count == 0:
+            if index_lines is not None:
+                why = f"the keyframe index file {cfg.keyframes} has no keyframe line (only TRACKING LOST lines)"
+            else:
+                n = len(scene) if cfg.max_frames is None else min(cfg.max_frames, len(scene))
+                n_valid = int(np.isfinite(scene.world_T_cam[:n]).all(axis=(1, 2)).sum())
+                why = (f"of its {n} frames ({n_valid} with a valid pose) fewer than two became keyframes: a "
+                       "prediction needs a second keyframe, which needs the camera to move (pose distance 0.1, "
+                       "about 10 cm) since the first one, with valid poses")
+            raise SceneError(f"{cfg.scene}: no keyframe was predicted: {why}. Nothing was written")
+
+        lost_seen = sum(1 for line in index_lines if line is None) if index_lines is not None else 0
+        metrics = writer.finish()
+        resolved = {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()}
+        resolved.update({"weights_resolved": str(weights_path), "network_resolved": network, "size_wh": list(size),
+                         "weights_metadata": {"arch": meta["arch"], "provenance": meta["provenance"]}})
+        from videomvs.io_utils import write_json_atomic
+
+        write_json_atomic(folder / "config.json", resolved)
+        ms = 1000.0 * elapsed / max(writer.count, 1)
+        print(f"{writer.count} keyframes predicted in {elapsed:.1f} s ({ms:.0f} ms per keyframe incl. I/O)"
+              + (f"; {lost_seen} tracking losses in the index file" if lost_seen else ""))
+        if metrics is not None:
+            from videomvs.metrics import format_table
+
+            print(format_table(metrics["mean"]))
+        if recording is not None:
+            recording.close()
     except BaseException:
+        if writer is not None:
+            writer.close()
         if recording is not None:
             recording.close(keep=False)
         raise
-    elapsed = time.perf_counter() - t0
-    _finish(cfg, scene, predictor, index_lines, recording, out, predictions, used_lines, elapsed, size,
-            weights_path, network, meta)
-    return 0
-
-
-def _predict_all(cfg, scene, predictor, index_lines, recording, out, predictions, used_lines) -> None:
-    import cv2
-    import numpy as np
-
-    from videomvs.io_utils import write_png_atomic
-    from videomvs.online import predict_scene
-    from videomvs.viz.colormap import add_colorbar, colorize_depth
-
-    for pred in predict_scene(predictor, scene, index_lines=index_lines, max_frames=cfg.max_frames,
-                              progress=cfg.progress):
-        predictions.append(pred)
-        used_lines.append(" ".join([pred.name or str(pred.index)] + [n or "?" for n in pred.measurement_names]))
-        cx, cy = predictor.preprocessor.crop_x, predictor.preprocessor.crop_y
-        w, h = scene.image_size[0] - 2 * cx, scene.image_size[1] - 2 * cy  # the (cropped) region the network saw
-        depth_full = cv2.resize(pred.depth_hw, (w, h), interpolation=cv2.INTER_NEAREST)
-        mm = np.clip(np.round(depth_full * 1000.0), 0, 65535).astype(np.uint16)
-        stem = Path(pred.name or f"{pred.index:05d}").stem
-        write_png_atomic(out / "depth" / f"{stem}.png", mm)
-        preview = add_colorbar(colorize_depth(pred.depth_hw, *PREVIEW_RANGE_M), *PREVIEW_RANGE_M, "depth [m]")
-        write_png_atomic(out / "preview" / f"{stem}.png", preview)
-        if recording is not None:
-            from videomvs.viz.rerun_log import log_frame
-
-            gt = scene.depth(pred.index) if scene.has_depth else None
-            log_frame(recording, pred.index, pred.name or "", scene.image(pred.index), pred.depth_hw,
-                      predictor.network_K, pred.world_T_cam, gt_depth_hw=gt)
+    return {"keyframes": writer.count, "metrics": metrics is not None}
 
 
 def _crop(image, crop_x: int, crop_y: int):
@@ -210,52 +210,141 @@ def _crop(image, crop_x: int, crop_y: int):
     return image[crop_y:h - crop_y, crop_x:w - crop_x]
 
 
-def _finish(cfg, scene, predictor, index_lines, recording, out, predictions, used_lines, elapsed, size,
-            weights_path, network, meta) -> None:
-    import numpy as np
+class PredictionWriter:
+    """Writes ``videomvs predict``'s outputs into a folder keyframe by keyframe, so that memory stays flat.
 
-    from videomvs.io_utils import json_safe, save_npz_atomic, write_json_atomic, write_text_atomic
-    from videomvs.metrics import evaluate_predictions, format_table
+    :meth:`add` writes ``depth/NAME.png`` and ``preview/NAME.png`` and the ``keyframes.txt`` line, appends the
+    network-resolution depth to a raw float32 file (``.depth.f32``), scores the frame against its ground truth
+    (:func:`videomvs.metrics.depth_metrics`, the ground truth read for that frame only) and appends the frame's
+    small data (name, pose, indices, metrics) as a JSON line to ``.frames.jsonl``: nothing grows in memory with the
+    number of keyframes (not even small objects, which would fragment the heap between the large transient
+    buffers of the network). :meth:`finish` writes ``predictions.npz`` (the depth copied from the raw file in
+    chunks) and ``metrics.json`` from these files and removes them.
 
-    lost_seen = 0
-    if index_lines is not None:
-        lost_seen = sum(1 for line in index_lines if line is None)
-    if not predictions:
-        print("no keyframe was predicted (too little camera motion, or no valid poses)")
+    Args:
+        folder: where to write (the temporary folder of :func:`videomvs.outputs.output_folder`).
+        scene: the :class:`~videomvs.data.scene.Scene` (ground truth read per frame when it has depth).
+        predictor: the :class:`~videomvs.online.OnlineDepthPredictor` (network K, crop).
+        n_measurement: measurement frames per keyframe (width of ``measurement_index``, −1 padded).
+        max_depth: ignore ground truth beyond this depth in the metrics.
+        previews: write ``preview/NAME.png``.
+    """
 
-    # 4. outputs
-    names = np.array([p.name or str(p.index) for p in predictions], dtype=str)
-    depth = (np.stack([p.depth_hw for p in predictions]) if predictions
-             else np.zeros((0, size[1], size[0]), np.float32)).astype(np.float32)
-    save_npz_atomic(
-        out / "predictions.npz",
-        names=names,
-        depth=depth,
-        K=predictor.network_K.astype(np.float32),
-        world_T_cam=np.stack([p.world_T_cam for p in predictions]) if predictions else np.zeros((0, 4, 4)),
-        frame_index=np.array([p.index for p in predictions], dtype=np.int64),
-        crop_xy=np.array([predictor.preprocessor.crop_x, predictor.preprocessor.crop_y], dtype=np.int64),
-        measurement_index=np.array(
-            [p.measurement_indices + [-1] * (cfg.measurement_frames - len(p.measurement_indices)) for p in predictions],
-            dtype=np.int64,
-        ).reshape(len(predictions), -1),
-    )
-    write_text_atomic(out / "keyframes.txt", "".join(line + "\n" for line in used_lines))
-    resolved = {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()}
-    resolved.update({"weights_resolved": str(weights_path), "network_resolved": network, "size_wh": list(size),
-                     "weights_metadata": {"arch": meta["arch"], "provenance": meta["provenance"]}})
-    write_json_atomic(out / "config.json", resolved)
-    ms = 1000.0 * elapsed / max(len(predictions), 1)
-    print(f"{len(predictions)} keyframes predicted in {elapsed:.1f} s ({ms:.0f} ms per keyframe incl. I/O)"
-          + (f"; {lost_seen} tracking losses in the index file" if lost_seen else ""))
-    if scene.has_depth and predictions:
-        cx, cy = predictor.preprocessor.crop_x, predictor.preprocessor.crop_y
-        gts = [_crop(scene.depth(p.index), cx, cy) for p in predictions]
-        result = evaluate_predictions(list(depth), gts, names=list(names), max_depth=cfg.max_depth)
-        write_json_atomic(out / "metrics.json", json_safe(result))
-        print(format_table(result["mean"]))
-    if recording is not None:
-        recording.close()
-        print(f"wrote {cfg.rerun}")
-    print(f"wrote {out}/predictions.npz, depth/, preview/, keyframes.txt, config.json"
-          + (", metrics.json" if scene.has_depth and predictions else ""))
+    def __init__(self, folder: Path, scene, predictor, *, n_measurement: int, max_depth: float | None = None,
+                 previews: bool = True) -> None:
+        self.folder = Path(folder)
+        self.scene = scene
+        self.predictor = predictor
+        self.n_measurement = n_measurement
+        self.max_depth = max_depth
+        self.previews = previews
+        self.count = 0  # keyframes written so far
+        self.shape: tuple[int, int] | None = None
+        (self.folder / "depth").mkdir(parents=True, exist_ok=True)
+        if previews:
+            (self.folder / "preview").mkdir(exist_ok=True)
+        self._raw_path = self.folder / _DEPTH_RAW
+        self._frames_path = self.folder / _FRAMES_JSONL
+        self._raw = open(self._raw_path, "wb")
+        self._frames = open(self._frames_path, "w", encoding="utf-8")
+        self._lines = open(self.folder / "keyframes.txt", "w", encoding="utf-8")
+
+    def add(self, pred) -> None:
+        """Write one keyframe's files and append its small data."""
+        import json
+
+        import cv2
+        import numpy as np
+
+        from videomvs.io_utils import write_png_atomic
+        from videomvs.metrics import depth_metrics
+        from videomvs.viz.colormap import add_colorbar, colorize_depth
+
+        depth = np.ascontiguousarray(pred.depth_hw, dtype=np.float32)
+        if self.shape is None:
+            self.shape = depth.shape
+        elif depth.shape != self.shape:
+            raise ValueError(f"keyframe {pred.name}: depth {depth.shape}, expected {self.shape}")
+        name = pred.name or str(pred.index)
+        cx, cy = self.predictor.preprocessor.crop_x, self.predictor.preprocessor.crop_y
+        w, h = self.scene.image_size[0] - 2 * cx, self.scene.image_size[1] - 2 * cy  # the region the network saw
+        depth_full = cv2.resize(depth, (w, h), interpolation=cv2.INTER_NEAREST)
+        mm = np.clip(np.round(depth_full * 1000.0), 0, 65535).astype(np.uint16)
+        stem = Path(pred.name or f"{pred.index:05d}").stem
+        write_png_atomic(self.folder / "depth" / f"{stem}.png", mm)
+        if self.previews:
+            preview = add_colorbar(colorize_depth(depth, *PREVIEW_RANGE_M), *PREVIEW_RANGE_M, "depth [m]")
+            write_png_atomic(self.folder / "preview" / f"{stem}.png", preview)
+        metrics = None
+        if self.scene.has_depth:
+            gt = _crop(self.scene.depth(pred.index), cx, cy)
+            try:
+                metrics = depth_metrics(depth, gt, max_depth=self.max_depth)
+            except ValueError as exc:  # as videomvs.metrics.evaluate_predictions reports it
+                raise ValueError(f"{name}: {exc}") from None
+        record = {
+            "name": name,
+            "index": int(pred.index),
+            "measurement": [int(i) for i in pred.measurement_indices]
+            + [-1] * (self.n_measurement - len(pred.measurement_indices)),
+            "pose": np.asarray(pred.world_T_cam, dtype=np.float64).reshape(-1).tolist(),  # exact through JSON
+            "metrics": metrics,
+        }
+        self._raw.write(depth.tobytes())
+        self._frames.write(json.dumps(record) + "\n")
+        self._lines.write(" ".join([pred.name or str(pred.index)] + [n or "?" for n in pred.measurement_names])
+                          + "\n")
+        self.count += 1
+
+    def finish(self) -> dict | None:
+        """Write predictions.npz and (with ground truth) metrics.json; returns the metrics, or None without them."""
+        import json
+        import math
+
+        import numpy as np
+
+        from videomvs.io_utils import json_safe, write_json_atomic
+        from videomvs.metrics import mean_metrics
+        from videomvs.outputs import RawArray, save_npz_streamed
+
+        self.close()
+        names: list[str] = []
+        poses: list[list[float]] = []
+        frame_index: list[int] = []
+        measurement_index: list[list[int]] = []
+        per_frame: list[dict] = []
+        with open(self._frames_path, encoding="utf-8") as fh:
+            for line in fh:
+                record = json.loads(line)
+                names.append(record["name"])
+                poses.append(record["pose"])
+                frame_index.append(record["index"])
+                measurement_index.append(record["measurement"])
+                if record["metrics"] is not None:
+                    per_frame.append({"name": record["name"], **record["metrics"]})
+        p = self.count
+        shape = self.shape if self.shape is not None else tuple(self.predictor.preprocessor.new_size[::-1])
+        save_npz_streamed(self.folder / "predictions.npz", {
+            "names": np.array(names, dtype=str),
+            "depth": RawArray(self._raw_path, np.dtype(np.float32), (p, *shape)),
+            "K": self.predictor.network_K.astype(np.float32),
+            "world_T_cam": np.array(poses, dtype=np.float64).reshape(p, 4, 4),
+            "frame_index": np.array(frame_index, dtype=np.int64),
+            "crop_xy": np.array([self.predictor.preprocessor.crop_x, self.predictor.preprocessor.crop_y],
+                                dtype=np.int64),
+            "measurement_index": np.array(measurement_index, dtype=np.int64).reshape(p, -1),
+        })
+        self._raw_path.unlink()
+        self._frames_path.unlink()
+        if not (self.scene.has_depth and p):
+            return None
+        n_scored = sum(1 for f in per_frame if not math.isnan(f["abs"]))
+        result = {"mean": mean_metrics(per_frame), "per_frame": per_frame, "n_frames": len(per_frame),
+                  "n_scored": n_scored}
+        write_json_atomic(self.folder / "metrics.json", json_safe(result))
+        return result
+
+    def close(self) -> None:
+        """Close the files written keyframe by keyframe (also after an error)."""
+        for fh in (self._raw, self._frames, self._lines):
+            fh.close()

@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-import re
 import time
 from dataclasses import dataclass
 from typing import Literal
 from pathlib import Path
 
+from videomvs.config_utils import parse_size
 from videomvs.errors import ConfigError
 
 
@@ -28,7 +28,7 @@ class SynthConfig:
     """Image size as WIDTHxHEIGHT."""
     objects: int | None = None
     """Number of objects in the room (0-60); default: 10-40 depending on the room size (rooms world: furniture
-    pieces, default 6-30)."""
+    pieces, default 8-40 by floor area)."""
     fps: float = 30.0
     """Frame rate (Hz) that the camera speeds refer to."""
     hfov_deg: float | None = None
@@ -48,14 +48,6 @@ class SynthConfig:
     """Replace an existing output folder (only once the new scene is complete)."""
     progress: bool = True
     """Show a progress bar."""
-
-
-def parse_size(text: str) -> tuple[int, int]:
-    """``"WxH"`` → ``(W, H)``; raises :class:`ConfigError` on anything else."""
-    match = re.fullmatch(r"\s*(\d+)\s*[xX×]\s*(\d+)\s*", text)
-    if not match:
-        raise ConfigError(f"--size must look like 320x256 (WIDTHxHEIGHT), got {text!r}")
-    return int(match.group(1)), int(match.group(2))
 
 
 def run(config: SynthConfig) -> int:

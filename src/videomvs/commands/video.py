@@ -12,6 +12,10 @@ import tyro
 
 VIDEO_FILE = "video.mp4"
 
+VIDEO_TAG = b"written by videomvs video\n"
+"""Payload of the ISO-BMFF ``free`` box appended to every mp4 this command writes (players skip ``free`` boxes):
+it marks the file as ours, so that a later run may replace it without --overwrite."""
+
 
 @dataclass
 class VideoConfig:
@@ -20,6 +24,10 @@ class VideoConfig:
     All depth panels share one fixed colour range, written on their colour bars (by default 0 m to the 99th
     percentile of the predicted depth, rounded up to 0.5 m); the error panel maps 0 … --error-max metres.
     Without ground-truth depth the last two panels are blank.
+
+    The file is written under a temporary name beside FILE.mp4 and renamed when complete. An existing file is
+    replaced only if this command wrote it (or with --overwrite); FILE.mp4 may not lie in the scene's images/ or
+    depth/; one run at a time per file (lock file .FILE.mp4.lock).
     """
 
     pred_dir: tyro.conf.Positional[Annotated[Path, tyro.conf.arg(metavar="PRED_DIR")]]
@@ -42,6 +50,10 @@ class VideoConfig:
     """matplotlib colour map of the error panel."""
     max_frames: Annotated[int | None, tyro.conf.arg(metavar="N")] = None
     """Only the first N predicted keyframes."""
+    overwrite: bool = False
+    """Replace an existing FILE.mp4 that ``videomvs video`` did not write (without it such a file is refused)."""
+    progress: bool = True
+    """Show a progress bar (--no-progress for logs)."""
 
 
 def default_depth_max(depth_phw: np.ndarray) -> float:
@@ -56,14 +68,27 @@ def default_depth_max(depth_phw: np.ndarray) -> float:
     return max(0.5, math.ceil(float(np.percentile(flat, 99)) / 0.5) * 0.5)
 
 
-def run(cfg: VideoConfig) -> int:
-    from tqdm import tqdm
+def _free_box(payload: bytes) -> bytes:
+    import struct
 
-    from videomvs.data.scene import load_scene
+    return struct.pack(">I", 8 + len(payload)) + b"free" + payload
+
+
+def written_by_video(path: Path) -> bool:
+    """Whether ``path`` ends with the ``free`` box this command appends (:data:`VIDEO_TAG`)."""
+    box = _free_box(VIDEO_TAG)
+    with open(path, "rb") as fh:
+        fh.seek(0, 2)
+        if fh.tell() < len(box):
+            return False
+        fh.seek(-len(box), 2)
+        return fh.read() == box
+
+
+def run(cfg: VideoConfig) -> int:
     from videomvs.errors import ConfigError
-    from videomvs.recon.predictions import load_predictions
-    from videomvs.viz.colormap import colormap_lut, strip_image
-    from videomvs.viz.video import Mp4Writer
+    from videomvs.outputs import output_file, refuse_overlap
+    from videomvs.viz.colormap import colormap_lut
 
     if not cfg.fps > 0:
         raise ConfigError(f"--fps must be positive, got {cfg.fps}")
@@ -82,16 +107,43 @@ def run(cfg: VideoConfig) -> int:
     if out.suffix.lower() != ".mp4":
         raise ConfigError(f"--out {out}: expected a file name ending in .mp4")
 
+    refuse_overlap(out, scene=cfg.scene)
+    from videomvs.recon.predictions import load_predictions, predictions_path
+
+    if not predictions_path(cfg.pred_dir).is_file():  # its clear error, before FILE.mp4's folder is created
+        load_predictions(cfg.pred_dir)
+    # refused, locked and checked for writing before anything is loaded; written under a temporary name
+    with output_file(out, command="video", overwrite=cfg.overwrite, is_ours=written_by_video) as tmp:
+        writer, depth_max = _write_video(cfg, tmp)
+        with open(tmp, "ab") as fh:
+            fh.write(_free_box(VIDEO_TAG))
+    assert writer.size_wh is not None
+    print(f"wrote {writer.n_frames} frames ({writer.size_wh[0]}×{writer.size_wh[1]}, {cfg.fps:g} fps, depth "
+          f"{cfg.depth_min:g}–{depth_max:g} m, error 0–{cfg.error_max:g} m) -> {out}")
+    return 0
+
+
+def _write_video(cfg: VideoConfig, path: Path):
+    from tqdm import tqdm
+
+    from videomvs.data.scene import load_scene
+    from videomvs.errors import ConfigError
+    from videomvs.recon.predictions import load_predictions
+    from videomvs.viz.colormap import strip_image
+    from videomvs.viz.video import Mp4Writer
+
     preds = load_predictions(cfg.pred_dir)
     scene = load_scene(cfg.scene, check_files=False)
     n = len(preds) if cfg.max_frames is None else min(cfg.max_frames, len(preds))
+    if n == 0:
+        raise ConfigError(f"{cfg.pred_dir}: predictions.npz holds no keyframe; there is nothing to show")
     indices = [scene.index_of(name) for name in preds.names[:n]]
     depth_max = cfg.depth_max if cfg.depth_max is not None else default_depth_max(preds.depth[:n])
     if not depth_max > cfg.depth_min:
         raise ConfigError(f"--depth-max ({depth_max}) must be larger than --depth-min ({cfg.depth_min})")
 
-    with Mp4Writer(out, fps=cfg.fps) as writer:
-        for k in tqdm(range(n), desc="video", unit="frame"):
+    with Mp4Writer(path, fps=cfg.fps) as writer:
+        for k in tqdm(range(n), desc="video", unit="frame", disable=not cfg.progress):
             idx = indices[k]
             gt = scene.depth(idx) if scene.has_depth else None
             strip = strip_image(
@@ -100,7 +152,4 @@ def run(cfg: VideoConfig) -> int:
                 title=preds.names[k],
             )
             writer.append(strip)
-    assert writer.size_wh is not None
-    print(f"wrote {writer.n_frames} frames ({writer.size_wh[0]}×{writer.size_wh[1]}, {cfg.fps:g} fps, depth "
-          f"{cfg.depth_min:g}–{depth_max:g} m, error 0–{cfg.error_max:g} m) -> {out}")
-    return 0
+    return writer, depth_max

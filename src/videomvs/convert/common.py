@@ -27,6 +27,8 @@ from typing import Any, Callable, Iterable, Iterator, Sequence
 
 import numpy as np
 
+from videomvs.config_utils import parse_size  # noqa: F401  (re-exported: `--size` of `videomvs convert`)
+from videomvs.data.scene import read_image_rgb as read_color  # the one colour-image reader (H×W×3 uint8 RGB)
 from videomvs.errors import ConfigError, SceneError
 from videomvs.io_utils import write_json_atomic, write_png_atomic, write_text_atomic
 from videomvs.log import logger
@@ -106,17 +108,6 @@ class ConvertOptions:
                 value = list(value)
             out[name] = value
         return out
-
-
-def parse_size(text: str) -> tuple[int, int]:
-    """Parse ``"WxH"`` (e.g. ``"640x480"``) into ``(width, height)``; ConfigError otherwise."""
-    m = re.fullmatch(r"\s*(\d+)\s*[xX]\s*(\d+)\s*", text)
-    if not m:
-        raise ConfigError(f"--size must look like WIDTHxHEIGHT (e.g. 640x480), got {text!r}")
-    width, height = int(m.group(1)), int(m.group(2))
-    if width < 1 or height < 1:
-        raise ConfigError(f"--size must be positive, got {text!r}")
-    return width, height
 
 
 def read_split_file(path: Path) -> list[str]:
@@ -286,22 +277,6 @@ def load_matrix_file(path: Path, shape: tuple[int, int]) -> np.ndarray:
 # ----------------------------------------------------------------------------------------------------------------
 # image I/O and resizing
 # ----------------------------------------------------------------------------------------------------------------
-
-
-def read_color(path: Path) -> np.ndarray:
-    """Read a colour image (PNG/JPEG) as H×W×3 uint8 RGB; SceneError naming the file if unreadable."""
-    import cv2
-
-    try:
-        data = np.fromfile(str(path), dtype=np.uint8)
-    except FileNotFoundError:
-        raise SceneError(f"{path}: image not found") from None
-    except OSError as exc:
-        raise SceneError(f"{path}: cannot read ({exc.strerror or exc})") from None
-    image = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
-    if image is None:
-        raise SceneError(f"{path}: not a readable image")
-    return np.ascontiguousarray(image[..., ::-1])
 
 
 def read_depth_raw(path: Path) -> np.ndarray:

@@ -16,6 +16,9 @@ whose message names the offending file (and line, for ``poses.txt``). Frames, ax
 from __future__ import annotations
 
 import os
+import sys
+import tempfile
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
@@ -124,11 +127,85 @@ def _check_complete(path: Path, data: bytes) -> None:
             raise SceneError(f"{path}: truncated JPEG (no end-of-image marker at the end of the file)")
 
 
+# libjpeg reports damaged entropy-coded data only as a warning printed on stderr (and OpenCV then returns the
+# garbled image); these are the warnings (libjpeg-turbo's jerror.h, JWRN_*) that mean the pixels are wrong.
+_LIBJPEG_CORRUPTION = (
+    "Corrupt JPEG data",  # extraneous bytes before a marker, bad Huffman/arithmetic code, premature end of segment
+    "Premature end of JPEG file",
+    "Inconsistent progression sequence",
+    "Invalid SOS parameters",
+)
+_LIBJPEG_HARMLESS = ("bad ICC marker",)  # a damaged colour profile: the image data are intact
+_stderr_lock = threading.Lock()
+
+
+def _new_stderr_lock() -> None:
+    global _stderr_lock
+    _stderr_lock = threading.Lock()  # a child forked while another thread decoded must not inherit a held lock
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_new_stderr_lock)
+
+
+def _imdecode_capturing_stderr(buf: np.ndarray, flags: int) -> tuple[np.ndarray | None, str]:
+    """``cv2.imdecode`` with file descriptor 2 redirected to a temporary file: (image, what was printed).
+
+    Serialised by a lock; anything other threads print meanwhile is captured too, so the caller passes what is not
+    a libjpeg warning back to stderr. Where descriptor 2 cannot be duplicated, decodes without capturing.
+    """
+    import cv2
+
+    with _stderr_lock:
+        try:
+            sys.stderr.flush()
+        except (AttributeError, OSError, ValueError):
+            pass
+        try:
+            saved = os.dup(2)
+        except OSError:
+            return cv2.imdecode(buf, flags), ""
+        try:
+            with tempfile.TemporaryFile() as capture:
+                os.dup2(capture.fileno(), 2)
+                try:
+                    image = cv2.imdecode(buf, flags)
+                finally:
+                    os.dup2(saved, 2)
+                capture.seek(0)
+                text = capture.read().decode("utf-8", errors="replace")
+        finally:
+            os.close(saved)
+    return image, text
+
+
+def _decode_jpeg(path: Path, buf: np.ndarray, flags: int) -> np.ndarray | None:
+    image, printed = _imdecode_capturing_stderr(buf, flags)
+    corrupt: list[str] = []
+    passed_on: list[str] = []
+    for line in printed.splitlines(keepends=True):
+        text = line.strip()
+        if any(m in text for m in _LIBJPEG_CORRUPTION) and not any(m in text for m in _LIBJPEG_HARMLESS):
+            corrupt.append(text)
+        else:
+            passed_on.append(line)
+    if passed_on:
+        try:
+            sys.stderr.write("".join(passed_on))
+            sys.stderr.flush()
+        except (AttributeError, OSError, ValueError):
+            pass
+    if corrupt:
+        raise SceneError(f"{path}: corrupt JPEG, the image would be garbled (libjpeg: {corrupt[0]})")
+    return image
+
+
 def _decode(path: Path, data: bytes, flags: int) -> np.ndarray:
     import cv2
 
     _check_complete(path, data)
-    image = cv2.imdecode(np.frombuffer(data, dtype=np.uint8), flags)
+    buf = np.frombuffer(data, dtype=np.uint8)
+    image = _decode_jpeg(path, buf, flags) if data.startswith(_JPEG_SOI) else cv2.imdecode(buf, flags)
     if image is None or image.size == 0:
         raise SceneError(f"{path}: not a readable image (corrupt or unsupported format)")
     return image
@@ -144,7 +221,8 @@ def read_image_rgb(path: str | os.PathLike) -> np.ndarray:
         ``(H, W, 3)`` uint8 RGB array.
 
     Raises:
-        SceneError: naming the file, if it is missing, empty, truncated or not decodable.
+        SceneError: naming the file, if it is missing, empty, truncated, not decodable, or a JPEG whose data
+            libjpeg reports as corrupt (it would decode to a garbled image).
     """
     import cv2
 
@@ -313,12 +391,26 @@ def read_intrinsics(path: str | os.PathLike, image_size: tuple[int, int] | None 
 
 
 def _list_images(images_dir: Path) -> list[Path]:
+    # trailing whitespace does not hide an image ("a.png " is listed, then refused by _check_name)
     files = [
         p
         for p in images_dir.iterdir()
-        if not p.name.startswith(".") and p.suffix.lower() in IMAGE_SUFFIXES and p.is_file()
+        if not p.name.startswith(".") and Path(p.name.rstrip()).suffix.lower() in IMAGE_SUFFIXES and p.is_file()
     ]
     return sorted(files, key=lambda p: p.name)
+
+
+def _check_name(images_dir: Path, name: str) -> None:
+    """Image names go into space-separated keyframe index files (one line per keyframe) and JSON: no whitespace."""
+    if any(c.isspace() for c in name):
+        raise SceneError(
+            f"{images_dir}: the image name {name!r} contains whitespace (a space, tab or line break); keyframe "
+            "index files separate names by spaces and lines, so rename the file"
+        )
+    try:
+        name.encode("utf-8")
+    except UnicodeEncodeError:
+        raise SceneError(f"{images_dir}: the image name {name!r} is not valid UTF-8; rename the file") from None
 
 
 def _name_list(names: Sequence[str], limit: int = 5) -> str:
@@ -332,6 +424,7 @@ def load_scene(
     require_depth: bool = False,
     check_files: bool = True,
     max_frames: int | None = None,
+    progress: bool = True,
 ) -> Scene:
     """Load and validate a scene folder.
 
@@ -343,6 +436,7 @@ def load_scene(
             uint16 of its image's size. Without it only the first image is decoded (for the image size).
         max_frames: keep only the first ``max_frames`` frames (the whole scene is still checked for consistent
             counts and poses).
+        progress: show a progress bar while ``check_files`` decodes the files (on a terminal only); False: never.
 
     Returns:
         The validated :class:`Scene`.
@@ -367,6 +461,7 @@ def load_scene(
         raise SceneError(f"{images_dir}: no images (*.png, *.jpg, *.jpeg) found")
     stems: dict[str, str] = {}
     for p in image_paths:
+        _check_name(images_dir, p.name)
         if p.stem in stems:
             raise SceneError(f"{images_dir}: two images share the name {p.stem!r} ({stems[p.stem]} and {p.name})")
         stems[p.stem] = p.name
@@ -413,7 +508,7 @@ def load_scene(
     K = read_intrinsics(K_path, image_size)
 
     if check_files:
-        _check_all_files(image_paths, depth_paths, image_size)
+        _check_all_files(image_paths, depth_paths, image_size, progress)
     elif depth_paths is not None:
         data = _read_bytes(depth_paths[0], "depth")
         size = _image_size_from_header(data)
@@ -434,11 +529,14 @@ def load_scene(
     )
 
 
-def _check_all_files(image_paths: list[Path], depth_paths: list[Path] | None, image_size: tuple[int, int]) -> None:
+def _check_all_files(image_paths: list[Path], depth_paths: list[Path] | None, image_size: tuple[int, int],
+                     progress: bool = True) -> None:
     from tqdm import tqdm
 
     width, height = image_size
-    for i in tqdm(range(len(image_paths)), desc="checking scene files", unit="frame", disable=None, leave=False):
+    frames = tqdm(range(len(image_paths)), desc="checking scene files", unit="frame",
+                  disable=None if progress else True, leave=False)  # None: shown on a terminal only
+    for i in frames:
         rgb = read_image_rgb(image_paths[i])
         if rgb.shape[:2] != (height, width):
             raise SceneError(

@@ -759,7 +759,7 @@ def generate_rooms(rng: np.random.Generator, index=None, *, n_objects: int | Non
         rng: random generator (all randomness of the scene comes from it).
         index: the :class:`~videomvs.synthetic.assets.AssetIndex` (default: :func:`~videomvs.synthetic.assets.load_index`).
         n_objects: furniture pieces to place (tables, chairs, beds …; small objects come on top), or None for a
-            number that grows with the floor area (6–30).
+            number that grows with the floor area (8–40).
         max_texture_side: longest side of the textures and photos, in texels.
     Returns:
         The :class:`~videomvs.synthetic.meshworld.MeshWorld`.

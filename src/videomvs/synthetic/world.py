@@ -47,7 +47,7 @@ class SyntheticConfig:
     """Image height in pixels."""
     n_objects: int | None = None
     """Number of objects in the room (0–60); None draws 10–40 depending on the floor area. In the rooms world:
-    furniture pieces (small objects on tables and shelves come on top); None draws 6–30 by the floor area."""
+    furniture pieces (small objects on tables and shelves come on top); None draws 8–40 by the floor area."""
     fps: float = 30.0
     """Frame rate (Hz) that the trajectory speeds refer to."""
     min_speed: float = 0.1

@@ -18,6 +18,7 @@ from typing import Annotated, Any, Literal, Optional, Union
 
 import tyro
 
+from videomvs.config_utils import NETWORK_SIZE_MULTIPLE, parse_size
 from videomvs.errors import ConfigError
 from videomvs.models.networks import ArchConfig
 from videomvs.models.presets import PRESETS, TRAIN_SIZES, arch_from_preset
@@ -137,7 +138,7 @@ class DataConfig:
             raise ConfigError(f"--data.rooms-fraction must be in [0, 1], got {self.rooms_fraction}")
         parse_size(self.synthetic_size, "--data.synthetic-size", multiple=1)
         if self.image_size is not None:
-            parse_size(self.image_size, "--data.image-size")
+            parse_size(self.image_size, "--data.image-size", multiple=NETWORK_SIZE_MULTIPLE)
 
 
 @dataclass
@@ -262,7 +263,7 @@ class TrainConfigBase:
         """(width, height) of the network input."""
         if self.data.image_size is None:
             return TRAIN_SIZES[self.preset]
-        return parse_size(self.data.image_size, "--data.image-size")
+        return parse_size(self.data.image_size, "--data.image-size", multiple=NETWORK_SIZE_MULTIPLE)
 
 
 @dataclass
@@ -364,17 +365,6 @@ Changing a stage's steps is allowed only for stages that have not started."""
 
 # ---------------------------------------------------------------------------------------------------------------
 # sizes and JSON conversion
-
-
-def parse_size(text: str, option: str, multiple: int = 32) -> tuple[int, int]:
-    """``"256x256"`` → (256, 256); both positive multiples of ``multiple`` or :class:`ConfigError`."""
-    try:
-        w, h = (int(v) for v in str(text).lower().split("x"))
-    except ValueError:
-        raise ConfigError(f"{option} must look like WIDTHxHEIGHT (e.g. 256x256), got {text!r}") from None
-    if w <= 0 or h <= 0 or w % multiple or h % multiple:
-        raise ConfigError(f"{option} {text}: width and height must be positive multiples of {multiple}")
-    return w, h
 
 
 def config_to_dict(cfg: Any) -> dict[str, Any]:
