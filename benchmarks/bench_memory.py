@@ -28,19 +28,12 @@ import numpy as np
 import torch
 
 
-def rss_mib() -> float:
-    """Resident set size now, MiB (/proc/self/statm; the peak from getrusage where /proc is missing)."""
-    try:
-        import os
-
-        pages = int(Path("/proc/self/statm").read_text().split()[1])
-        return pages * os.sysconf("SC_PAGE_SIZE") / 2**20
-    except (OSError, ValueError, IndexError):
-        return peak_mib()
-
-
 def peak_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # kB on Linux
+
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _stream import rss_mb as rss_mib  # noqa: E402  (one RSS reader for the benchmarks)
 
 
 class StreamScene:

@@ -156,3 +156,25 @@ def test_cli_success_and_errors(tmp_path):
         proc = _run_cli(*args)
         assert proc.returncode == 2, (args, proc.stdout, proc.stderr)
         assert message in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_convert_command_nests_the_library_options():
+    """One definition: the command's options are ConvertOptions (types and defaults included), not a copy."""
+    import dataclasses
+
+    from videomvs.cli import parse_config
+    from videomvs.commands.convert import ConvertConfig
+    from videomvs.convert.common import ConvertOptions
+
+    assert [f.name for f in dataclasses.fields(ConvertConfig)] == ["format", "src", "out", "conversion"]
+    cfg = parse_config("convert", ConvertConfig, ["tum", "src", "--out", "o", "--size", "640x480",
+                                                  "--frame-skip", "3", "--tum-intrinsics", "official"], "convert")
+    assert isinstance(cfg.conversion, ConvertOptions)
+    assert cfg.conversion == ConvertOptions(frame_skip=3, size=(640, 480), tum_intrinsics="official")
+    assert parse_config("convert", ConvertConfig, ["tum", "src", "--out", "o"], "convert").conversion == \
+        ConvertOptions()
+
+
+def test_convert_bad_size_is_exit_2(tmp_path):
+    proc = _run_cli("tum", str(tmp_path), "--out", str(tmp_path / "o"), "--size", "640by480")
+    assert proc.returncode == 2 and "WIDTHxHEIGHT" in proc.stderr and "Traceback" not in proc.stderr

@@ -5,11 +5,13 @@ See ``docs/datasets.md`` for every format: where to get it, what is read, units 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Literal
 
 import tyro
+
+from videomvs.convert.common import ConvertOptions
 
 Format = Literal["scannet", "7scenes", "tum", "iclnuim", "rgbdscenes", "colmap", "nerfstudio"]
 
@@ -26,66 +28,23 @@ class ConvertConfig:
     """Output folder: dataset formats write OUT/<scene name>, capture formats (colmap, nerfstudio) write OUT. It may
     not be the source folder or contain it (nor --images-dir, --depth-dir, --rendered-depth); one conversion at a
     time per OUT (lock file .OUT.lock beside it)."""
-    frame_skip: int = 1
-    """Keep every K-th source frame (frame names keep the source index)."""
-    size: str | None = None
-    """Output size WIDTHxHEIGHT (e.g. 640x480); colour INTER_AREA/LINEAR, depth NEAREST, K scaled. Default: keep."""
-    split_file: Path | None = None
-    """Convert only the scenes listed in this file (one name per line), e.g. ScanNet's scannetv2_val.txt."""
-    overwrite: bool = False
-    """Convert again scenes that are already complete (otherwise they are skipped)."""
-    rendered_depth: Path | None = None
-    """7scenes: folder of rendered depth maps (registered to colour) used instead of the raw Kinect depth."""
-    max_time_gap: float = 0.02
-    """tum: largest timestamp gap in seconds when pairing depth with colour and ground-truth poses."""
-    tum_intrinsics: Literal["camera", "official"] = "camera"
-    """tum: 'camera' = freiburg1/2/3 calibration from the sequence name; 'official' = 525/525/320/240."""
-    intrinsics: tuple[float, float, float, float] | None = None
-    """7scenes/tum/iclnuim/rgbdscenes: fx fy cx cy at the source resolution, replacing the dataset's values."""
-    depth_dir: Path | None = None
-    """colmap/nerfstudio: folder of depth maps named like the images (.png or .npy)."""
-    depth_unit: float = 0.001
-    """colmap/nerfstudio: metres per depth unit (0.001 = millimetre PNGs)."""
-    scale: float = 1.0
-    """colmap/nerfstudio: metric scale factor multiplying the pose translations (SfM is scale-free)."""
-    undistort: bool = False
-    """colmap/nerfstudio: remove lens distortion with OpenCV (default: ignore it with a warning)."""
-    images_dir: Path | None = None
-    """colmap: folder of the images named in images.txt (default: images/ beside sparse/)."""
-    half_pixel: bool = True
-    """colmap/nerfstudio: subtract 0.5 px from cx, cy (their pixel centres are at +0.5; ours at integers)."""
+    conversion: tyro.conf.OmitArgPrefixes[ConvertOptions] = field(default_factory=ConvertOptions)
+    """The conversion options (one definition with the library's :class:`ConvertOptions`)."""
 
 
 def run(config: ConvertConfig) -> int:
     """Convert, then re-check every resulting scene with ``load_scene``; returns the exit status."""
     from videomvs.convert import FORMATS, convert
-    from videomvs.convert.common import ConvertOptions, parse_size
     from videomvs.data.scene import load_scene
     from videomvs.errors import ConfigError
     from videomvs.outputs import output_lock, refuse_overlap
 
     # the output folder: never the source (or around it), one run at a time; checked before anything is read
-    source = config.src  # a missing one is reported by the converter
+    source, options = config.src, config.conversion  # a missing source is reported by the converter
     source_folder = source if source.is_dir() else (source.parent if source.exists() else None)
-    refuse_overlap(config.out, inputs=[source_folder, config.images_dir, config.depth_dir, config.rendered_depth])
+    refuse_overlap(config.out, inputs=[source_folder, options.images_dir, options.depth_dir, options.rendered_depth])
     if config.out.exists() and not config.out.is_dir():
         raise ConfigError(f"--out {config.out} is an existing file; expected a folder")
-    options = ConvertOptions(
-        frame_skip=config.frame_skip,
-        size=parse_size(config.size) if config.size is not None else None,
-        split_file=config.split_file,
-        overwrite=config.overwrite,
-        rendered_depth=config.rendered_depth,
-        max_time_gap=config.max_time_gap,
-        tum_intrinsics=config.tum_intrinsics,
-        intrinsics=config.intrinsics,
-        depth_dir=config.depth_dir,
-        depth_unit=config.depth_unit,
-        scale=config.scale,
-        undistort=config.undistort,
-        images_dir=config.images_dir,
-        half_pixel=config.half_pixel,
-    )
     with output_lock(config.out):
         _remove_stale_partials(config.out, multi=FORMATS[config.format][1])
         results = convert(config.format, config.src, config.out, options)

@@ -23,15 +23,26 @@ import re
 import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable, Iterator, Sequence
+from typing import Annotated, Any, Callable, Iterable, Iterator, Literal, Sequence
 
 import numpy as np
+import tyro
+import tyro.constructors
 
-from videomvs.config_utils import parse_size  # noqa: F401  (re-exported: `--size` of `videomvs convert`)
+from videomvs.config_utils import parse_size
 from videomvs.data.scene import read_image_rgb as read_color  # the one colour-image reader (H×W×3 uint8 RGB)
 from videomvs.errors import ConfigError, SceneError
 from videomvs.io_utils import write_json_atomic, write_png_atomic, write_text_atomic
 from videomvs.log import logger
+
+def _size_from_args(args: list[str]) -> tuple[int, int]:
+    return parse_size(args[0], "--size")
+
+
+#: ``(width, height)`` that the command line reads as ``WIDTHxHEIGHT`` (one :func:`parse_size` rule).
+SizeOption = Annotated[tuple[int, int], tyro.constructors.PrimitiveConstructorSpec(
+    nargs=1, metavar="WIDTHxHEIGHT", instance_from_str=_size_from_args,
+    is_instance=lambda v: isinstance(v, tuple) and len(v) == 2, str_from_instance=lambda v: [f"{v[0]}x{v[1]}"])]
 
 MARKER_NAME = "conversion.json"
 PARTIAL_PREFIX = "."
@@ -43,41 +54,42 @@ PARTIAL_SUFFIX = ".partial"
 # ----------------------------------------------------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
+@dataclass
 class ConvertOptions:
     """Everything a converter may need; each format reads only the fields it declares in ``OPTION_NAMES``.
 
-    Attributes:
-        frame_skip: keep every ``frame_skip``-th source frame (indices 0, K, 2K, ...).
-        size: output ``(width, height)`` or None to keep the source size.
-        split_file: text file listing the scene names to convert (one per line); None converts all.
-        overwrite: re-convert scenes that are already complete.
-        rendered_depth: 7-Scenes: folder of rendered depth maps used instead of the raw Kinect depth.
-        max_time_gap: TUM: largest timestamp difference (s) accepted when associating depth, colour and pose.
-        tum_intrinsics: TUM: ``"camera"`` (per-camera calibration from the sequence name) or ``"official"``.
-        intrinsics: ``(fx, fy, cx, cy)`` at the source resolution, replacing a dataset's fixed intrinsics.
-        depth_dir: capture formats: folder of depth maps named like the images (stem match).
-        depth_unit: capture formats: metres per unit of a depth PNG / .npy value.
-        scale: capture formats: metric scale factor multiplying the pose translations (SfM is scale-free).
-        undistort: capture formats: undistort images (and depth) with OpenCV instead of ignoring distortion.
-        images_dir: COLMAP: folder holding the images named in ``images.txt``.
-        half_pixel: capture formats: subtract 0.5 px from cx, cy (COLMAP/nerfstudio put pixel centres at +0.5).
+    The same dataclass is the options of ``videomvs convert`` (nested in its config without a prefix), so the
+    command line and the library take one set of fields, types and defaults.
     """
 
     frame_skip: int = 1
-    size: tuple[int, int] | None = None
+    """Keep every K-th source frame (indices 0, K, 2K, ...; frame names keep the source index)."""
+    size: SizeOption | None = None
+    """Output size WIDTHxHEIGHT (e.g. 640x480); colour INTER_AREA/LINEAR, depth NEAREST, K scaled. Default: keep."""
     split_file: Path | None = None
+    """Convert only the scenes listed in this file (one name per line), e.g. ScanNet's scannetv2_val.txt."""
     overwrite: bool = False
+    """Convert again scenes that are already complete (otherwise they are skipped)."""
     rendered_depth: Path | None = None
+    """7scenes: folder of rendered depth maps (registered to colour) used instead of the raw Kinect depth."""
     max_time_gap: float = 0.02
-    tum_intrinsics: str = "camera"
+    """tum: largest timestamp gap in seconds when pairing depth with colour and ground-truth poses."""
+    tum_intrinsics: Literal["camera", "official"] = "camera"
+    """tum: 'camera' = freiburg1/2/3 calibration from the sequence name; 'official' = 525/525/320/240."""
     intrinsics: tuple[float, float, float, float] | None = None
+    """7scenes/tum/iclnuim/rgbdscenes: fx fy cx cy at the source resolution, replacing the dataset's values."""
     depth_dir: Path | None = None
+    """colmap/nerfstudio: folder of depth maps named like the images (.png or .npy; stem match)."""
     depth_unit: float = 0.001
+    """colmap/nerfstudio: metres per depth unit (0.001 = millimetre PNGs)."""
     scale: float = 1.0
+    """colmap/nerfstudio: metric scale factor multiplying the pose translations (SfM is scale-free)."""
     undistort: bool = False
+    """colmap/nerfstudio: remove lens distortion with OpenCV (default: ignore it with a warning)."""
     images_dir: Path | None = None
+    """colmap: folder of the images named in images.txt (default: images/ beside sparse/)."""
     half_pixel: bool = True
+    """colmap/nerfstudio: subtract 0.5 px from cx, cy (their pixel centres are at +0.5; ours at integers)."""
 
     def __post_init__(self) -> None:
         if self.frame_skip < 1:
