@@ -111,7 +111,7 @@ def box_parts(center: Sequence[float], half_size: Sequence[float], materials: in
         corners([-hx, hx, hx, -hx], [-hy] * 4, [-hz, -hz, hz, hz]),  # −y
         corners([hx, -hx, -hx, hx], [hy] * 4, [-hz, -hz, hz, hz]),  # +y
     ]
-    rot = _rot_z(yaw)
+    rot = rotation_z(yaw)
     centre = np.asarray(center, dtype=np.float64)
     return [quad_part(f @ rot.T + centre, m, tile_size=tile_size, object_id=object_id)
             for f, m in zip(faces, mats)]
@@ -168,6 +168,7 @@ def transformed(part: MeshPart, world_T_obj: np.ndarray) -> MeshPart:
                     part.object_id)
 
 
-def _rot_z(yaw: float) -> np.ndarray:
+def rotation_z(yaw: float) -> np.ndarray:
+    """(3, 3) rotation by ``yaw`` radians about the world's z (up) axis."""
     c, s = math.cos(yaw), math.sin(yaw)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])

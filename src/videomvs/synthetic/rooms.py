@@ -32,8 +32,9 @@ import cv2
 import numpy as np
 
 from videomvs.synthetic import assets as assets_mod
+from videomvs.synthetic.meshes import quad_part, rotation_z
 from videomvs.synthetic.meshworld import AssetCredit, MeshPart, MeshWorld, SurfaceMaterial
-from videomvs.synthetic.scene import FreeSpace, PointLight, clearance_map, largest_free_area
+from videomvs.synthetic.scene import FreeSpace, PointLight, clearance_map, largest_free_area, rect_xy
 
 #: Horizontal side range (m) of the bounding rectangle and height range (m) of the ceiling.
 SIDE_RANGE = (3.0, 7.0)
@@ -116,32 +117,6 @@ def _yaw_facing(direction_xy: np.ndarray) -> float:
     return math.atan2(float(direction_xy[0]), float(-direction_xy[1]))
 
 
-def _rot_z(yaw: float) -> np.ndarray:
-    c, s = math.cos(yaw), math.sin(yaw)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-def _rect_corners(center_xy: np.ndarray, half_xy: tuple[float, float], yaw: float) -> np.ndarray:
-    """(4, 2) corners of a rectangle of half extents ``half_xy`` rotated by ``yaw`` about ``center_xy``."""
-    hx, hy = half_xy
-    local = np.array([[-hx, -hy], [hx, -hy], [hx, hy], [-hx, hy]])
-    return local @ _rot_z(yaw)[:2, :2].T + center_xy
-
-
-def quad(corner: np.ndarray, edge_u: np.ndarray, edge_v: np.ndarray, uv0: tuple[float, float],
-         uv_size: tuple[float, float]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """A rectangle ``corner + a·edge_u + b·edge_v`` (a, b ∈ [0, 1]) as two triangles.
-
-    Returns:
-        ``(vertices_43, triangles_23, uv_42)``: the texture coordinate of ``corner + a·edge_u + b·edge_v`` is
-        ``uv0 + (a·uv_size[0], b·uv_size[1])``.
-    """
-    c = np.asarray(corner, dtype=np.float64)
-    v = np.stack([c, c + edge_u, c + edge_u + edge_v, c + edge_v]).astype(np.float32)
-    uv = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], dtype=np.float64) * uv_size + uv0
-    return v, np.array([[0, 1, 2], [0, 2, 3]], dtype=np.int32), uv.astype(np.float32)
-
-
 class _Builder:
     """Mutable state of one generation."""
 
@@ -198,10 +173,13 @@ class _Builder:
         return self._models[model.key]
 
     # meshes -------------------------------------------------------------------------------------------------
-    def add_quad(self, corner, edge_u, edge_v, material: int, uv0=(0.0, 0.0), uv_size=(1.0, 1.0),
+    def add_quad(self, corner, edge_u, edge_v, material: int, *, tile=None, uv_offset=(0.0, 0.0),
                  object_id: int = 0) -> None:
-        v, t, uv = quad(corner, np.asarray(edge_u, float), np.asarray(edge_v, float), uv0, uv_size)
-        self.parts.append(MeshPart(v, t, uv, None, material, object_id))
+        """The rectangle ``corner + a·edge_u + b·edge_v`` (a, b ∈ [0, 1]); UVs as :func:`meshes.quad_part` gives
+        them (one texture over it, or metric with ``tile`` metres per repeat, ``u`` along ``edge_u``)."""
+        c, u, v = (np.asarray(x, dtype=np.float64) for x in (corner, edge_u, edge_v))
+        self.parts.append(quad_part(np.stack([c, c + u, c + u + v, c + v]), material, tile_size=tile,
+                                    uv_offset=uv_offset, object_id=object_id))
 
     def add_light(self, light: PointLight, host: int = 0) -> None:
         self.lights.append(light)
@@ -212,7 +190,7 @@ class _Builder:
         base height ``z``, turned by ``yaw``; returns the new object id."""
         loaded = self.model(model)
         object_id = len(self.objects) + 1
-        rot = _rot_z(yaw)
+        rot = rotation_z(yaw)
         t = np.array([center_xy[0], center_xy[1], z])
         for k, part in enumerate(loaded.parts):
             if part.opacity < 0.5:  # glass: see-through, as for a depth sensor
@@ -325,10 +303,10 @@ def _architecture(b: _Builder, plan: _Plan, height: float) -> None:
     ceil_mat, cw, ch = tiled([], 1.0, (0.75, 0.92))
     wall_mat, ww, wh = tiled(walls, 0.55, (0.55, 0.9))
     for x0, y0, x1, y1 in plan.floor_rects:
-        b.add_quad((x0, y0, 0.0), (x1 - x0, 0, 0), (0, y1 - y0, 0), floor_mat, (x0 / fw, y0 / fh),
-                   ((x1 - x0) / fw, (y1 - y0) / fh))
-        b.add_quad((x0, y0, height), (x1 - x0, 0, 0), (0, y1 - y0, 0), ceil_mat, (x0 / cw, y0 / ch),
-                   ((x1 - x0) / cw, (y1 - y0) / ch))
+        b.add_quad((x0, y0, 0.0), (x1 - x0, 0, 0), (0, y1 - y0, 0), floor_mat, tile=(fw, fh),
+                   uv_offset=(x0 / fw, y0 / fh))
+        b.add_quad((x0, y0, height), (x1 - x0, 0, 0), (0, y1 - y0, 0), ceil_mat, tile=(cw, ch),
+                   uv_offset=(x0 / cw, y0 / ch))
 
     thickness = float(rng.uniform(*WALL_THICKNESS))
     _openings(b, plan, height, thickness)
@@ -353,13 +331,14 @@ def _architecture(b: _Builder, plan: _Plan, height: float) -> None:
         b.add_quad((a[0], a[1], -0.05), (c[0] - a[0], c[1] - a[1], 0.0), (0, 0, top + 0.05), mat)
     g_mat, gw, gh = tiled(grounds, 0.0, (0.3, 0.5))
     g_mat = b.material(b.materials[g_mat].color, b.materials[g_mat].texture, emissive=True)
-    b.add_quad((lo[0], lo[1], -0.05), (hi[0] - lo[0], 0, 0), (0, hi[1] - lo[1], 0), g_mat, (0, 0),
-               ((hi[0] - lo[0]) / gw, (hi[1] - lo[1]) / gh))
+    b.add_quad((lo[0], lo[1], -0.05), (hi[0] - lo[0], 0, 0), (0, hi[1] - lo[1], 0), g_mat, tile=(gw, gh))
     if skies:
         s_mat = b.material((gain, gain, gain), b.texture(skies[int(rng.integers(len(skies)))]), emissive=True)
     else:
         s_mat = b.material((0.6 * gain, 0.75 * gain, 0.95 * gain), emissive=True)
-    b.add_quad((lo[0], lo[1], top), (hi[0] - lo[0], 0, 0), (0, hi[1] - lo[1], 0), s_mat, (0, 0), (3.0, 3.0))
+    # sky images have no physical size: three repeats across the box
+    b.add_quad((lo[0], lo[1], top), (hi[0] - lo[0], 0, 0), (0, hi[1] - lo[1], 0), s_mat,
+               tile=((hi[0] - lo[0]) / 3.0, (hi[1] - lo[1]) / 3.0))
 
 
 def _rectangular(model) -> bool:
@@ -454,8 +433,8 @@ def _wall_mesh(b: _Builder, wall: _Wall, height: float, thickness: float, mat: i
         for z_a, z_c in spans:
             if z_c - z_a < 1e-6:
                 continue
-            b.add_quad(wall.point(s_a, z_a), u3 * (s_c - s_a), (0, 0, z_c - z_a), mat,
-                       ((wall.s_offset + s_a) / tile_w, z_a / tile_h), ((s_c - s_a) / tile_w, (z_c - z_a) / tile_h))
+            b.add_quad(wall.point(s_a, z_a), u3 * (s_c - s_a), (0, 0, z_c - z_a), mat, tile=(tile_w, tile_h),
+                       uv_offset=((wall.s_offset + s_a) / tile_w, z_a / tile_h))
     out = np.append(-wall.inward, 0.0) * thickness
     for s0, s1, z0, z1, _ in wall.openings:
         for s in (s0, s1):
@@ -487,7 +466,7 @@ def _against_wall(b: _Builder, plan: _Plan, model, kind: str, *, corner: bool = 
             continue
         centre = w.a + (s + 0.5 * model.width) * w.along + (0.5 * model.depth + 0.01) * w.inward
         yaw = _yaw_facing(w.inward)
-        corners = _rect_corners(centre, (0.5 * model.width, 0.5 * model.depth), yaw)
+        corners = rect_xy(centre[0], centre[1], 0.5 * model.width, 0.5 * model.depth, yaw)
         if z >= 1.2:  # wall-mounted high up (upper cabinets, frames): no footprint on the floor
             ok = not (plan.mask(corners, margin=0.0) & (1 - plan.inside)).any()
         else:
@@ -507,7 +486,7 @@ def _free_standing(b: _Builder, plan: _Plan, model, kind: str, *, axis_p: float 
         centre = np.array([rng.uniform(0.3, lx - 0.3), rng.uniform(0.3, ly - 0.3)])
         yaw = float(rng.integers(4)) * math.pi / 2 if rng.uniform() < axis_p else float(rng.uniform(-math.pi, math.pi))
         yaw += float(rng.normal(0.0, 0.05))
-        corners = _rect_corners(centre, (0.5 * model.width, 0.5 * model.depth), yaw)
+        corners = rect_xy(centre[0], centre[1], 0.5 * model.width, 0.5 * model.depth, yaw)
         if plan.try_occupy(corners):
             return b.add_model(model, centre, model.elevation, yaw, kind), centre, yaw
     return None
@@ -524,7 +503,7 @@ def _table_with_chairs(b: _Builder, plan: _Plan, table, chairs: list, kind: str 
     chair = _pick(rng, chairs, max_footprint=0.7)
     if chair is None:
         return ids
-    rot = _rot_z(yaw)[:2, :2]
+    rot = rotation_z(yaw)[:2, :2]
     seats = []
     for side, half, other in ((1, table.depth, table.width), (-1, table.depth, table.width),
                               (2, table.width, table.depth), (-2, table.width, table.depth)):
@@ -537,19 +516,26 @@ def _table_with_chairs(b: _Builder, plan: _Plan, table, chairs: list, kind: str 
             seats.append(local)
     order = rng.permutation(len(seats))
     n_chairs = int(rng.integers(2, max(3, len(seats) + 1)))
+    table_mask = plan.mask(rect_xy(centre[0], centre[1], 0.5 * table.width, 0.5 * table.depth, yaw), margin=0.02)
     for j in order[:n_chairs]:
         pos = centre + rot @ seats[j]
         facing = centre - pos
         chair_yaw = _yaw_facing(facing / (np.linalg.norm(facing) + 1e-9)) + float(rng.normal(0.0, 0.15))
-        corners = _rect_corners(pos, (0.5 * chair.width, 0.5 * chair.depth), chair_yaw)
-        m = plan.mask(corners, margin=0.0)
-        table_mask = plan.mask(_rect_corners(centre, (0.5 * table.width, 0.5 * table.depth), yaw), margin=0.02)
-        clash = m & (plan.occupied & ~table_mask.astype(bool)).astype(np.uint8)
-        if clash.any() or (m & plan.reserved).any() or not plan.enough_free(plan.occupied | m):
-            continue
-        plan.occupied = plan.occupied | m
-        ids.append(b.add_model(chair, pos, chair.elevation, chair_yaw, "chair"))
+        oid = _tucked_chair(b, plan, chair, pos, chair_yaw, table_mask)
+        if oid is not None:
+            ids.append(oid)
     return ids
+
+
+def _tucked_chair(b: _Builder, plan: _Plan, chair, pos: np.ndarray, yaw: float, host_mask: np.ndarray) -> int | None:
+    """Place ``chair`` at ``pos`` turned by ``yaw`` unless it collides with anything but its table or desk
+    (``host_mask``: it may tuck under it), a reserved area, or closes the camera's free space; its object id."""
+    m = plan.mask(rect_xy(pos[0], pos[1], 0.5 * chair.width, 0.5 * chair.depth, yaw), margin=0.0)
+    if (m & plan.occupied & (1 - host_mask)).any() or (m & plan.reserved).any() or \
+            not plan.enough_free(plan.occupied | m):
+        return None
+    plan.occupied = plan.occupied | m
+    return b.add_model(chair, pos, chair.elevation, yaw, "chair")
 
 
 def _kitchen_run(b: _Builder, plan: _Plan, height: float) -> list[int]:
@@ -612,7 +598,7 @@ def _small_objects(b: _Builder, supports: list[tuple[object, np.ndarray, float, 
             if any(np.linalg.norm(local - p) < radius + r for p, r in placed):
                 continue
             placed.append((local, radius))
-            pos = centre + _rot_z(yaw)[:2, :2] @ local
+            pos = centre + rotation_z(yaw)[:2, :2] @ local
             b.add_model(item, pos, z + top, yaw + float(rng.uniform(-math.pi, math.pi)),
                         "table_lamp" if lamp else "small")
             budget -= 1
@@ -665,7 +651,7 @@ def _ceiling_lamps(b: _Builder, plan: _Plan, height: float) -> None:
             host = b.add_model(lamp, pos, height - lamp.height, yaw, "ceiling_lamp")
             z_light = height - lamp.height - 0.05
             if lamp.light_sources:  # the catalog's bulb, in the lamp's frame
-                bulb = _rot_z(yaw) @ np.asarray(lamp.light_sources[0].position)
+                bulb = rotation_z(yaw) @ np.asarray(lamp.light_sources[0].position)
                 pos, z_light = pos + bulb[:2], float(height - lamp.height + bulb[2])
         warm = np.array([1.0, 0.95, 0.85]) + rng.uniform(-0.04, 0.04, 3)
         b.add_light(PointLight((float(pos[0]), float(pos[1]), float(z_light)), float(rng.uniform(0.9, 1.5) / n),
@@ -725,7 +711,7 @@ def _free_standing_flat(b: _Builder, plan: _Plan, model) -> bool:
     for _ in range(20):
         centre = np.array([rng.uniform(0.5, lx - 0.5), rng.uniform(0.5, ly - 0.5)])
         yaw = float(rng.integers(4)) * math.pi / 2
-        corners = _rect_corners(centre, (0.5 * model.width, 0.5 * model.depth), yaw)
+        corners = rect_xy(centre[0], centre[1], 0.5 * model.width, 0.5 * model.depth, yaw)
         if not (plan.mask(corners, margin=0.05) & (1 - plan.inside)).any():
             b.add_model(model, centre, 0.002, yaw, "rug")
             return True
@@ -737,18 +723,11 @@ def _chair_at_desk(b: _Builder, plan: _Plan, desk, chair) -> int:
     if chair is None:
         return 0
     _, centre, _, yaw, _ = b.placements[len(b.objects)]
-    front = _rot_z(yaw)[:2, :2] @ np.array([0.0, -1.0])
+    front = rotation_z(yaw)[:2, :2] @ np.array([0.0, -1.0])
     pos = centre + front * (0.5 * desk.depth + 0.5 * chair.depth - 0.2)
     chair_yaw = _yaw_facing(-front) + float(b.rng.normal(0.0, 0.2))
-    corners = _rect_corners(pos, (0.5 * chair.width, 0.5 * chair.depth), chair_yaw)
-    m = plan.mask(corners, margin=0.0)
-    desk_mask = plan.mask(_rect_corners(centre, (0.5 * desk.width, 0.5 * desk.depth), yaw), margin=0.02)
-    if (m & (plan.occupied & (1 - desk_mask))).any() or (m & plan.reserved).any() or \
-            not plan.enough_free(plan.occupied | m):
-        return 0
-    plan.occupied = plan.occupied | m
-    b.add_model(chair, pos, chair.elevation, chair_yaw, "chair")
-    return 1
+    desk_mask = plan.mask(rect_xy(centre[0], centre[1], 0.5 * desk.width, 0.5 * desk.depth, yaw), margin=0.02)
+    return int(_tucked_chair(b, plan, chair, pos, chair_yaw, desk_mask) is not None)
 
 
 def generate_rooms(rng: np.random.Generator, index=None, *, n_objects: int | None = None,
@@ -757,7 +736,8 @@ def generate_rooms(rng: np.random.Generator, index=None, *, n_objects: int | Non
 
     Args:
         rng: random generator (all randomness of the scene comes from it).
-        index: the :class:`~videomvs.synthetic.assets.AssetIndex` (default: :func:`~videomvs.synthetic.assets.load_index`).
+        index: the :class:`~videomvs.synthetic.assets.AssetIndex` (default:
+            :func:`~videomvs.synthetic.assets.load_index`).
         n_objects: furniture pieces to place (tables, chairs, beds …; small objects come on top), or None for a
             number that grows with the floor area (8–40).
         max_texture_side: longest side of the textures and photos, in texels.

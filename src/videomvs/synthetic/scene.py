@@ -295,7 +295,8 @@ class _Builder:
         return obj
 
 
-def _rect_xy(cx: float, cy: float, hx: float, hy: float, yaw: float) -> np.ndarray:
+def rect_xy(cx: float, cy: float, hx: float, hy: float, yaw: float) -> np.ndarray:
+    """(4, 2) corners of the rectangle of half extents ``(hx, hy)`` centred at ``(cx, cy)``, turned by ``yaw``."""
     c, s = math.cos(yaw), math.sin(yaw)
     local = np.array([[-hx, -hy], [hx, -hy], [hx, hy], [-hx, hy]])
     return local @ np.array([[c, s], [-s, c]]) + (cx, cy)
@@ -343,12 +344,12 @@ def _propose(b: _Builder, kind: str) -> tuple[Primitive, np.ndarray | None] | No
         if rng.uniform() < 0.2:
             yaw += rng.uniform(-0.17, 0.17)
         box = Box((pos[0], pos[1], h / 2), (w / 2, d / 2, h / 2), yaw, _pending(0.12))
-        return box, b.footprint_mask(_rect_xy(pos[0], pos[1], w / 2, d / 2, yaw))
+        return box, b.footprint_mask(rect_xy(pos[0], pos[1], w / 2, d / 2, yaw))
     if kind == "box_free":
         w, d, h = rng.uniform(0.3, 1.2), rng.uniform(0.3, 1.0), rng.uniform(0.3, 1.1)
         yaw = rng.uniform(-math.pi, math.pi) if rng.uniform() < 0.6 else 0.0
         x, y = rng.uniform(0.3, lx - 0.3), rng.uniform(0.3, ly - 0.3)
-        rect = _rect_xy(x, y, w / 2, d / 2, yaw)
+        rect = rect_xy(x, y, w / 2, d / 2, yaw)
         if rect.min() < 0.02 or (rect[:, 0] > lx - 0.02).any() or (rect[:, 1] > ly - 0.02).any():
             return None
         box = Box((x, y, h / 2), (w / 2, d / 2, h / 2), yaw, _pending(0.12))
@@ -406,7 +407,7 @@ def _propose(b: _Builder, kind: str) -> tuple[Primitive, np.ndarray | None] | No
     if kind == "quad_rug":
         hu, hv, yaw = rng.uniform(0.4, 1.2), rng.uniform(0.3, 1.0), rng.uniform(-math.pi, math.pi)
         x, y = rng.uniform(0.5, lx - 0.5), rng.uniform(0.5, ly - 0.5)
-        rect = _rect_xy(x, y, hu, hv, yaw)
+        rect = rect_xy(x, y, hu, hv, yaw)
         if rect.min() < 0.01 or (rect[:, 0] > lx - 0.01).any() or (rect[:, 1] > ly - 0.01).any():
             return None
         c, s = math.cos(yaw), math.sin(yaw)
