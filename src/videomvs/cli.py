@@ -21,7 +21,7 @@ import sys
 import threading
 import types
 import typing
-from typing import Any, Iterator, Sequence
+from typing import Any, Callable, Iterator, Sequence
 
 # name -> (module, config class, one-line help)
 COMMANDS: dict[str, tuple[str, str, str]] = {
@@ -154,6 +154,14 @@ def _help_registry() -> Any:
     registry = ConstructorRegistry()
     busy: set[str] = set()  # the rules ask the other rules for the spec they then adjust: no re-entry
 
+    def default_spec(kind: str, get: Callable[[Any], Any], info: Any) -> Any:
+        """The spec tyro would build without our rule of ``kind`` (which stays out while it is asked)."""
+        busy.add(kind)
+        try:
+            return get(info)
+        finally:
+            busy.discard(kind)
+
     @registry.primitive_rule
     def optional_metavar(type_info: PrimitiveTypeInfo) -> Any:
         if "primitive" in busy:
@@ -161,11 +169,7 @@ def _help_registry() -> Any:
         tp = type_info.type
         if typing.get_origin(tp) not in (typing.Union, types.UnionType) or type(None) not in typing.get_args(tp):
             return None
-        busy.add("primitive")
-        try:
-            spec = ConstructorRegistry.get_primitive_spec(type_info)
-        finally:
-            busy.discard("primitive")
+        spec = default_spec("primitive", ConstructorRegistry.get_primitive_spec, type_info)
         if not isinstance(spec, PrimitiveConstructorSpec):
             return spec
         return dataclasses.replace(spec, metavar=_strip_none_metavar(spec.metavar))
@@ -174,11 +178,7 @@ def _help_registry() -> Any:
     def plain_helptexts(info: StructTypeInfo) -> Any:
         if "struct" in busy:
             return None
-        busy.add("struct")
-        try:
-            spec = ConstructorRegistry.get_struct_spec(info)
-        finally:
-            busy.discard("struct")
+        spec = default_spec("struct", ConstructorRegistry.get_struct_spec, info)
         if not isinstance(spec, StructConstructorSpec):
             return spec
 

@@ -401,24 +401,29 @@ def output_folder(out: str | os.PathLike, *, command: str, overwrite: bool = Fal
     with output_lock(out, label=label):
         remove_stale_temporaries(out, command)
         previous = _previous_outputs(out, command, overwrite, label)
-        try:
-            tmp = _make_temp_folder(out, command)
-        except OSError as exc:
-            raise OutputError(f"{label}: cannot write in {out.parent}: {exc.strerror or exc}") from None
-        try:
-            try:
-                yield tmp
-                written = {p.name for p in tmp.iterdir()}
-                marker = marker_name(command)
-                _write_marker(tmp, command, written - {marker}, info)
-                with _signals_deferred():
-                    _swap_in(tmp, out, previous | set(outputs) | written, marker)
-            except OSError as exc:
-                raise _wrap_os_error(exc, label) from exc
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
-        shutil.rmtree(tmp, ignore_errors=True)  # the replaced entries (gone already after a plain rename)
+        with _staging(out, command, label) as tmp:  # afterwards: the replaced entries go with it
+            yield tmp
+            written = {p.name for p in tmp.iterdir()}
+            marker = marker_name(command)
+            _write_marker(tmp, command, written - {marker}, info)
+            with _signals_deferred():
+                _swap_in(tmp, out, previous | set(outputs) | written, marker)
+
+
+@contextlib.contextmanager
+def _staging(target: Path, command: str, label: str) -> Iterator[Path]:
+    """A temporary folder beside ``target`` for the block, removed afterwards whatever happens; an ``OSError``
+    creating it or inside the block becomes an :class:`OutputError` naming ``label``."""
+    try:
+        tmp = _make_temp_folder(target, command)
+    except OSError as exc:
+        raise OutputError(f"{label}: cannot write in {target.parent}: {exc.strerror or exc}") from None
+    try:
+        yield tmp
+    except OSError as exc:
+        raise _wrap_os_error(exc, label) from exc
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -447,19 +452,10 @@ def output_file(path: str | os.PathLike, *, command: str, overwrite: bool = Fals
             if not ours:
                 raise OutputError(f"{label} exists and was not written by 'videomvs {command}'; choose "
                                   "another name, or pass --overwrite to replace it")
-        try:
-            tmp = _make_temp_folder(path, command)
-        except OSError as exc:
-            raise OutputError(f"{label}: cannot write in {path.parent}: {exc.strerror or exc}") from None
-        try:
-            try:
-                yield tmp / path.name
-                with _signals_deferred():
-                    os.replace(tmp / path.name, path)
-            except OSError as exc:
-                raise _wrap_os_error(exc, label) from exc
-        finally:
-            shutil.rmtree(tmp, ignore_errors=True)
+        with _staging(path, command, label) as tmp:
+            yield tmp / path.name
+            with _signals_deferred():
+                os.replace(tmp / path.name, path)
 
 
 # ----------------------------------------------------------------------------------------------------------------

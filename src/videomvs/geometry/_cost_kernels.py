@@ -15,15 +15,10 @@ gradients are deterministic.
 from __future__ import annotations
 
 import math
-import os
 
-import numba
 import numpy as np
 
-if "NUMBA_THREADING_LAYER" not in os.environ:
-    # Numba's own thread pool: its OpenMP layer would share torch's OpenMP runtime and reset torch's thread count
-    # (breaking --threads and bit-exact resumes); the work-queue layer touches nothing of torch's.
-    numba.config.THREADING_LAYER = "workqueue"
+from videomvs._numba import numba  # the work-queue threading layer (see videomvs._numba)
 
 N_CHUNKS = 4
 """Private scatter buffers of the backward pass (deterministic for any number of threads)."""

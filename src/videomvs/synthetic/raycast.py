@@ -49,23 +49,18 @@ from __future__ import annotations
 
 import contextlib
 import math
-import os
 import time
 from dataclasses import dataclass
 from typing import Any, Iterator
 
 import cv2
-import numba
 import numpy as np
 import torch
 
+from videomvs._numba import numba  # the work-queue threading layer (see videomvs._numba)
 from videomvs.synthetic.meshworld import MeshWorld
 from videomvs.synthetic.render import RenderOutput, check_camera
 from videomvs.synthetic.scene import DirectionalLight, PointLight
-
-if "NUMBA_THREADING_LAYER" not in os.environ:
-    # as in videomvs.geometry._cost_kernels: Numba's own thread pool, which touches nothing of torch's OpenMP runtime
-    numba.config.THREADING_LAYER = "workqueue"
 
 #: Default of ``MeshRenderer(shadows=...)`` (see the module docstring and :class:`MeshRenderer` for the cost).
 DEFAULT_SHADOWS = True
