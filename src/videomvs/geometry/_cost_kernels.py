@@ -18,7 +18,7 @@ import math
 
 import numpy as np
 
-from videomvs._numba import numba  # the work-queue threading layer (see videomvs._numba)
+from videomvs.geometry._numba import numba  # the work-queue threading layer (see that module)
 
 N_CHUNKS = 4
 """Private scatter buffers of the backward pass (deterministic for any number of threads)."""

@@ -57,7 +57,7 @@ import cv2
 import numpy as np
 import torch
 
-from videomvs._numba import numba  # the work-queue threading layer (see videomvs._numba)
+from videomvs.geometry._numba import numba  # the work-queue threading layer (see that module)
 from videomvs.synthetic.meshworld import MeshWorld
 from videomvs.synthetic.render import RenderOutput, check_camera
 from videomvs.synthetic.scene import DirectionalLight, PointLight
