@@ -66,12 +66,12 @@ def test_device_batches_errors() -> None:
         DeviceSyntheticBatches(mixed, 2, "cpu")
 
 
-def _script(out: Path, *extra: str) -> subprocess.CompletedProcess:
+def _script(out: Path, *extra: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess:
     cmd = [sys.executable, str(REPO / "scripts" / "train_gpu.py"), "--out", str(out), "--device", "cpu",
            "--preset", "small", "--n-planes", "8", "--hyper-channels", "4", "--size", "64x64", "--scenes", "1",
            "--frames", "40", "--texture-size", "64", "--pair-batch", "2", "--fusion-batch", "1",
            "--subsequence-length", "3", "--log-every", "1", "--bn-recalibration-batches", "1", "--no-progress", *extra]
-    return subprocess.run(cmd, capture_output=True, text=True, env={"OMP_NUM_THREADS": "1", "PATH": ""})
+    return subprocess.run(cmd, capture_output=True, text=True, env={"OMP_NUM_THREADS": "1", "PATH": "", **(env or {})})
 
 
 @pytest.mark.slow
@@ -129,3 +129,25 @@ def test_device_batches_share_scenes_and_cache() -> None:
     assert sum(len(c) for c in pairs._cache) >= 3  # frames rendered for the subsequences are cached once
     with pytest.raises(ValueError, match="same scene"):
         DeviceSyntheticBatches(_configs(2), 2, "cpu", share_with=pairs)
+
+
+@pytest.mark.slow
+def test_train_gpu_script_lite0_backbone_on_the_mixed_world(tmp_path: Path) -> None:
+    from videomvs.synthetic.assets import AssetsMissing, load_index
+    from videomvs.weights import read_metadata
+
+    try:
+        load_index()
+    except AssetsMissing as exc:  # pragma: no cover - CI installs the packages
+        pytest.skip(f"rooms-world assets not installed: {str(exc).splitlines()[0]}")
+    out = tmp_path / "lite0"
+    done = _script(out, "--backbone", "efficientnet-lite0", "--world", "mix", "--scenes", "2", "--max-pair-steps", "1",
+                   "--max-fusion-steps", "4", env={"XDG_CACHE_HOME": str(tmp_path / "cache")})
+    assert done.returncode == 0, done.stderr
+    assert "EfficientNet-Lite0 ImageNet weights" in done.stderr and "world mix" in done.stderr
+    config = json.loads((out / "report.json").read_text())["config"]
+    assert config["backbone"] == "efficientnet-lite0" and config["world"] == "mix"
+    for name in ("pairnet.safetensors", "fusionnet.safetensors"):
+        assert read_metadata(out / name)["arch"]["backbone"] == "efficientnet-lite0"
+    bad = _script(tmp_path / "bad", "--world", "mix", "--rooms-fraction", "1.5")
+    assert bad.returncode == 2 and "--rooms-fraction" in bad.stderr and not (tmp_path / "bad").exists()

@@ -28,7 +28,7 @@ import signal
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator
 
 import numpy as np
 import torch
@@ -599,9 +599,91 @@ def train(cfg: AnyTrainConfig) -> Path:
                 dist.destroy_process_group()
 
 
-def _train(cfg: AnyTrainConfig, resuming: bool, run: Path, dist_info: DistInfo) -> Path:
-    device = resolve_device(cfg.device, dist_info)
-    amp_dtype, use_scaler = resolve_amp(cfg.amp, device)
+def train_step(objective: torch.nn.Module, optimizer: torch.optim.Optimizer, scaler: torch.amp.GradScaler,
+               params: list[torch.nn.Parameter], batch: dict[str, torch.Tensor], flips: torch.Tensor | None = None,
+               *, lr: float | None = None, grad_clip: float | None = None,
+               check_loss: Callable[[float], None] | None = None) -> tuple[float, dict[str, Any]]:
+    """One optimiser step of a training objective (the step of ``videomvs train`` and ``scripts/train_gpu.py``).
+
+    Args:
+        objective: a :func:`~videomvs.train.objectives.make_objective` module (or its DDP wrapper), called as
+            ``objective(images, depths, world_T_cam, K, flips) -> (loss, info)``.
+        optimizer: the stage's optimiser over ``params``.
+        scaler: the loss scaler, ``torch.amp.GradScaler(enabled=…)`` (enabled for fp16 autocast only; disabled
+            it is a plain backward and ``optimizer.step()``).
+        params: the trainable parameters (for ``grad_clip``).
+        batch: ``images`` (B, L, 3, H, W), ``depths`` (B, L, 1, H, W), ``world_T_cam`` (B, L, 4, 4), ``K`` (B, 3, 3)
+            on the training device.
+        flips: optional per-sample horizontal flips (pair network).
+        lr: learning rate to set on every parameter group first (None: keep).
+        grad_clip: clip the gradient norm to this value (None: no clipping).
+        check_loss: called with the loss value after the forward pass, before any parameter changes; it may
+            raise to abandon the step (default: :class:`TrainingError` on a non-finite loss).
+
+    Returns:
+        ``(loss_value, info)``: the loss as a float and the objective's info dict.
+    """
+    if lr is not None:
+        for group in optimizer.param_groups:
+            group["lr"] = lr
+    loss, info = objective(batch["images"], batch["depths"], batch["world_T_cam"], batch["K"], flips)
+    loss_value = float(loss.detach())
+    if check_loss is not None:
+        check_loss(loss_value)
+    elif not math.isfinite(loss_value):
+        raise TrainingError(f"the loss became non-finite ({loss_value})")
+    optimizer.zero_grad(set_to_none=True)
+    scaler.scale(loss).backward()
+    if grad_clip is not None:
+        scaler.unscale_(optimizer)
+        torch.nn.utils.clip_grad_norm_(params, grad_clip)
+    scaler.step(optimizer)
+    scaler.update()
+    return loss_value, info
+
+
+def checkpoint_payload(cfg: AnyTrainConfig, model: torch.nn.Module, step: int, stage_name: str,
+                       **extra: Any) -> dict[str, Any]:
+    """What every checkpoint holds (network, architecture, preset, step, stage, model weights on the CPU), plus
+    ``extra`` (a numbered checkpoint adds the optimiser, scaler, RNG and stage position; a best one its metrics)."""
+    return {
+        "network": cfg.network,
+        "arch": json.dumps(cfg.arch_config().to_dict()),
+        "preset": cfg.preset,
+        "step": step,
+        "stage_name": stage_name,
+        "model": {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()},
+        **extra,
+    }
+
+
+def restore(cfg: AnyTrainConfig, run: Path, resuming: bool, model: torch.nn.Module, stages: list[Stage]
+            ) -> tuple[dict[str, Any] | None, list[str]]:
+    """Load the newest checkpoint of ``run`` into ``model`` when resuming (checking that it fits the
+    configuration and stage lengths), else apply the initial weights; returns ``(checkpoint or None, notes)``."""
+    latest = ckpt_io.latest_checkpoint(run) if resuming else None
+    if latest is None:
+        notes = initialise_weights(model, cfg)
+        if resuming:
+            notes.append(f"--resume: no checkpoint in {run} yet, starting from step 0")
+        return None, notes
+    state = ckpt_io.load_checkpoint(latest)
+    saved_arch = _normalised_arch(ckpt_io.checkpoint_arch(state))
+    if state["network"] != cfg.network or saved_arch != cfg.arch_config().to_dict():
+        raise ckpt_io.CheckpointError(f"{latest}: its network/architecture differs from {run / 'config.json'}")
+    expected = locate_step(stages, int(state["step"]))
+    saved_at = (int(state["stage_index"]), int(state["stage_step"]))
+    at_stage_end = saved_at[1] == stages[saved_at[0]].steps if saved_at[0] < len(stages) else False
+    if expected != saved_at and not (at_stage_end and expected == (saved_at[0] + 1, 0)):
+        raise ckpt_io.CheckpointError(
+            f"{latest}: step {state['step']} is step {saved_at[1]} of stage {state['stage_name']}, but the "
+            "stage lengths given now put it elsewhere; only stages that have not started may change length"
+        )
+    model.load_state_dict(state["model"])
+    return state, [f"resuming from {latest} (step {state['step']})"]
+
+
+def _configure_torch(cfg: AnyTrainConfig, device: torch.device) -> None:
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     if cfg.deterministic:
@@ -610,6 +692,189 @@ def _train(cfg: AnyTrainConfig, resuming: bool, run: Path, dist_info: DistInfo) 
         torch.backends.cudnn.benchmark = False
     elif device.type == "cuda":
         torch.backends.cudnn.benchmark = True
+
+
+@dataclass
+class _StageRun:
+    """One stage as set up for training: its trainable parameters, optimiser, loss scaler and objective."""
+
+    params: list[torch.nn.Parameter]
+    optimizer: torch.optim.Optimizer
+    scaler: torch.amp.GradScaler
+    objective: torch.nn.Module
+    wrapped: torch.nn.Module  # the objective, or its DistributedDataParallel wrapper
+
+
+@dataclass
+class _Trainer:
+    """The state of one training invocation, shared by its set-up, step, validation and checkpoint functions."""
+
+    cfg: AnyTrainConfig
+    run: Path
+    dist_info: DistInfo
+    device: torch.device
+    amp_dtype: torch.dtype | None
+    use_scaler: bool
+    stages: list[Stage]
+    model: PairNet
+    train_ds: TrainingDataset
+    val_ds: TrainingDataset | None
+    log: RunLog
+    state: dict[str, Any] | None  # the checkpoint resumed from
+    global_step: int = 0
+    best: dict[str, dict[str, float]] = dataclasses.field(default_factory=dict)
+    calibrated_at: int | None = None  # global step at which the BatchNorm statistics were last re-estimated
+
+    def info(self, msg: str) -> None:
+        _log(msg, self.dist_info)
+
+    # -- stage set-up -------------------------------------------------------------------------------------
+    def start_from_best(self, stage: Stage) -> None:
+        """A stage with ``init_from_best`` starts from the best validated weights of that earlier stage."""
+        best_path = ckpt_io.best_checkpoint_path(self.run, stage.init_from_best)
+        if best_path.is_file():
+            self.model.load_state_dict(ckpt_io.load_checkpoint(best_path)["model"])
+            self.calibrated_at = None  # other weights: their statistics are re-estimated in setup_stage
+            self.info(f"  stage {stage.name}: starting from {best_path}")
+        else:
+            self.info(f"  stage {stage.name}: no {best_path.name} (stage {stage.init_from_best} was not "
+                      "validated); continuing from the current weights")
+
+    def setup_stage(self, k: int, done_in_stage: int) -> _StageRun:
+        """Freeze/unfreeze for stage ``k``, build its optimiser, scaler and objective (restoring the optimiser
+        and scaler when resuming inside it), and re-estimate BatchNorm statistics where modules are frozen."""
+        cfg, stage = self.cfg, self.stages[k]
+        if done_in_stage == 0 and stage.init_from_best:
+            self.start_from_best(stage)
+        params = apply_stage(self.model, stage, freeze_bn=cfg.freeze_bn)
+        optimizer = make_optimizer(params, stage, cfg.betas, cfg.weight_decay)
+        scaler = torch.amp.GradScaler(self.device.type, enabled=self.use_scaler)
+        state = self.state
+        if state is not None and done_in_stage > 0 and int(state.get("stage_index", -1)) == k:
+            optimizer.load_state_dict(state["optimizer"])
+            if scaler.is_enabled() and state.get("scaler"):
+                scaler.load_state_dict(state["scaler"])
+        objective = make_objective(self.model, cfg.network, two_way=getattr(cfg, "two_way", True),
+                                   warp=stage.warp, amp_dtype=self.amp_dtype, cost_loss_weight=cfg.cost_loss_weight)
+        wrapped: torch.nn.Module = objective
+        if self.dist_info.enabled:
+            from torch.nn.parallel import DistributedDataParallel
+
+            wrapped = DistributedDataParallel(
+                objective, device_ids=[self.device.index] if self.device.type == "cuda" else None,
+                static_graph=True,  # same parameters used every step; finds the unused ones (FPN top conv)
+            )
+        self.info(f"  stage {stage.name}: {trainable_count(params):,} trainable parameters, lr {stage.lr:g}, "
+                  f"steps {done_in_stage}/{stage.steps}" + (f", warp {stage.warp}" if cfg.network == "fusion"
+                                                           else ""))
+        set_train_mode(self.model, stage, freeze_bn=cfg.freeze_bn)
+        if (cfg.bn_recalibration_batches and done_in_stage == 0 and self.calibrated_at != self.global_step
+                and set(stage.trainable) != set(MODULE_GROUPS)):
+            n = recalibrate_bn(objective, self.train_ds, cfg, self.device)  # frozen modules run in eval mode
+            self.calibrated_at = self.global_step
+            self.info(f"  stage {stage.name}: BatchNorm statistics re-estimated over {n} batches")
+        return _StageRun(params, optimizer, scaler, objective, wrapped)
+
+    # -- logging, validation, checkpoints -----------------------------------------------------------------
+    def log_step(self, stage: Stage, loss_value: float, info: dict[str, Any], lr: float, seconds: float) -> None:
+        count = float(info["l1_inv_count"])
+        l1 = float(info["l1_inv_sum"]) / count if count > 0 else float("nan")
+        loss_mean, l1_mean = _all_reduce_mean([loss_value, l1], self.dist_info, self.device)
+        self.log.scalars(self.global_step, {"train/loss": loss_mean, "train/l1_inv_full": l1_mean,
+                                            "train/lr": lr, "train/sec_per_step": seconds},
+                         {"split": "train", "stage": stage.name, "loss": loss_mean, "l1_inv_full": l1_mean,
+                          "lr": lr})
+
+    def validate_and_keep_best(self, stage: Stage, objective: torch.nn.Module) -> None:
+        """Validate on rank 0, log the metrics and keep ``best_<stage>.pt`` when the loss is the stage's lowest."""
+        if self.dist_info.is_main:
+            self.model.eval()
+            metrics = validate(objective, self.val_ds, self.cfg, self.device, self.cfg.progress)
+            self.log.scalars(self.global_step, {f"val/{k}": v for k, v in metrics.items()},
+                             {"split": "val", "stage": stage.name, **metrics})
+            previous = self.best.get(stage.name)
+            if math.isfinite(metrics["loss"]) and (previous is None or metrics["loss"] < previous["loss"]):
+                self.best[stage.name] = {"loss": metrics["loss"], "step": self.global_step,
+                                         "abs_inv": metrics.get("abs_inv", float("nan"))}
+                ckpt_io.save_checkpoint(ckpt_io.best_checkpoint_path(self.run, stage.name), checkpoint_payload(
+                    self.cfg, self.model, self.global_step, stage.name, val=metrics))
+            set_train_mode(self.model, stage, freeze_bn=self.cfg.freeze_bn)
+        self.best = _gather_objects(self.best, self.dist_info)[0]
+        _barrier(self.dist_info)
+
+    def save(self, k: int, stage_done: int, sr: _StageRun) -> None:
+        """A numbered checkpoint (every process's RNG state gathered; rank 0 writes and prunes)."""
+        rng_all = _gather_objects(ckpt_io.capture_rng(), self.dist_info)
+        if self.dist_info.is_main:
+            payload = checkpoint_payload(
+                self.cfg, self.model, self.global_step, self.stages[k].name,
+                stage_index=k, stage_step=stage_done, next_batch=self.global_step,
+                optimizer=sr.optimizer.state_dict(),
+                scaler=sr.scaler.state_dict() if sr.scaler.is_enabled() else None,
+                rng=rng_all, best=self.best, world_size=self.dist_info.world_size,
+                config=json.dumps(config_to_dict(self.cfg)))
+            ckpt_io.save_checkpoint(ckpt_io.step_checkpoint_path(self.run, self.global_step), payload)
+            ckpt_io.prune_checkpoints(self.run, self.cfg.keep_checkpoints)
+        _barrier(self.dist_info)
+
+    # -- the loop -----------------------------------------------------------------------------------------
+    def run_stage(self, k: int, done_in_stage: int, batches: Iterator, stop_flag: _StopFlag, bar: Any,
+                  steps_this_run: list[int]) -> bool:
+        """Train stage ``k`` from its step ``done_in_stage`` to its end; returns True when stopped early."""
+        cfg, stage = self.cfg, self.stages[k]
+        sr = self.setup_stage(k, done_in_stage)
+        stop_now = [0.0]
+
+        def check_loss(loss_value: float) -> None:  # one collective: a stop request anywhere, a bad loss anywhere
+            nonfinite = 0.0 if math.isfinite(loss_value) else 1.0
+            stop_now[0], any_nonfinite = _all_reduce_max([float(stop_flag.requested), nonfinite], self.dist_info,
+                                                         self.device)
+            if any_nonfinite:
+                raise TrainingError(
+                    f"the loss became non-finite at step {self.global_step + 1} (stage {stage.name}); the newest "
+                    f"checkpoint in {ckpt_io.checkpoint_dir(self.run)} is from before it"
+                )
+
+        t_last = time.perf_counter()
+        for s in range(done_in_stage, stage.steps):
+            lr_now = stage_lr(stage, s, cfg.lr_schedule, cfg.warmup_steps, cfg.lr_min_factor)
+            batch = _to_device(next(batches), self.device)
+            loss_value, info = train_step(sr.wrapped, sr.optimizer, sr.scaler, sr.params, batch,
+                                          _flips(cfg, self.global_step, self.dist_info.rank), lr=lr_now,
+                                          grad_clip=cfg.grad_clip, check_loss=check_loss)
+            self.global_step += 1
+            steps_this_run[0] += 1
+            stage_done = s + 1
+            end_of_stage = stage_done == stage.steps
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(stage=stage.name, loss=f"{loss_value:.4f}")
+            if self.global_step % cfg.log_every == 0 or end_of_stage:
+                now = time.perf_counter()
+                self.log_step(stage, loss_value, info, lr_now, now - t_last)
+                t_last = now
+            if cfg.preview_every and self.global_step % cfg.preview_every == 0 and self.dist_info.is_main:
+                self.log.image(f"preview/{stage.name}", preview_image(
+                    batch["images"][0, -1], batch["depths"][0, -1], info["depth"][0]), self.global_step)
+            validating = self.val_ds is not None and (
+                (cfg.val_every and self.global_step % cfg.val_every == 0) or end_of_stage)
+            if cfg.bn_recalibration_batches and (validating or end_of_stage):
+                recalibrate_bn(sr.objective, self.train_ds, cfg, self.device)  # on every process: same batches
+                self.calibrated_at = self.global_step
+            if validating:
+                self.validate_and_keep_best(stage, sr.objective)
+            stop = bool(stop_now[0]) or (cfg.stop_after is not None and steps_this_run[0] >= cfg.stop_after)
+            if self.global_step % cfg.ckpt_every == 0 or end_of_stage or stop:
+                self.save(k, stage_done, sr)
+            if stop:
+                return True
+        return False
+
+
+def _train(cfg: AnyTrainConfig, resuming: bool, run: Path, dist_info: DistInfo) -> Path:
+    device = resolve_device(cfg.device, dist_info)
+    amp_dtype, use_scaler = resolve_amp(cfg.amp, device)
+    _configure_torch(cfg, device)
     progress = cfg.progress and dist_info.is_main
     stages = stages_for(cfg)
     total_steps = stage_start(stages, len(stages))
@@ -617,53 +882,33 @@ def _train(cfg: AnyTrainConfig, resuming: bool, run: Path, dist_info: DistInfo) 
     # everything that can fail on bad input happens before anything is written
     train_ds, val_ds, summary = build_datasets(cfg, progress)
     model = build_model(cfg)
-    state = None
-    latest = ckpt_io.latest_checkpoint(run) if resuming else None
-    if latest is not None:
-        state = ckpt_io.load_checkpoint(latest)
-        saved_arch = _normalised_arch(ckpt_io.checkpoint_arch(state))
-        if state["network"] != cfg.network or saved_arch != cfg.arch_config().to_dict():
-            raise ckpt_io.CheckpointError(f"{latest}: its network/architecture differs from {run / 'config.json'}")
-        expected = locate_step(stages, int(state["step"]))
-        saved_at = (int(state["stage_index"]), int(state["stage_step"]))
-        at_stage_end = saved_at[1] == stages[saved_at[0]].steps if saved_at[0] < len(stages) else False
-        if expected != saved_at and not (at_stage_end and expected == (saved_at[0] + 1, 0)):
-            raise ckpt_io.CheckpointError(
-                f"{latest}: step {state['step']} is step {saved_at[1]} of stage {state['stage_name']}, but the "
-                "stage lengths given now put it elsewhere; only stages that have not started may change length"
-            )
-        model.load_state_dict(state["model"])
-        notes = [f"resuming from {latest} (step {state['step']})"]
-    else:
-        notes = initialise_weights(model, cfg)
-        if resuming:
-            notes.append(f"--resume: no checkpoint in {run} yet, starting from step 0")
+    state, notes = restore(cfg, run, resuming, model, stages)
     model.to(device)
     if amp_dtype is not None and device.type == "cpu":  # oneDNN's fast bf16 convolutions want NHWC end to end
         model.to(memory_format=torch.channels_last)
     _barrier(dist_info)
-
     if dist_info.is_main:
         run.mkdir(parents=True, exist_ok=True)
         write_run_config(cfg, stages, dist_info)
     _barrier(dist_info)
+
     global_step = int(state["step"]) if state is not None else 0
     log = RunLog(run, enabled=dist_info.is_main, tensorboard=cfg.tensorboard,
                  purge_step=global_step if resuming else None)
-    _log(f"videomvs train {cfg.network}: {summary}", dist_info)
+    trainer = _Trainer(cfg, run, dist_info, device, amp_dtype, use_scaler, stages, model, train_ds, val_ds, log,
+                       state, global_step, dict(state.get("best", {})) if state is not None else {})
+    trainer.info(f"videomvs train {cfg.network}: {summary}")
     for note in notes:
-        _log(f"  {note}", dist_info)
-    _log(f"  {sum(p.numel() for p in model.parameters()):,} parameters; {dist_info.world_size} process(es) on "
-         f"{device}; AMP {_amp_text(cfg.amp, amp_dtype, device)}; stages "
-         + ", ".join(f"{s.name} ({s.steps})" for s in stages), dist_info)
-
+        trainer.info(f"  {note}")
+    trainer.info(f"  {sum(p.numel() for p in model.parameters()):,} parameters; {dist_info.world_size} process(es) "
+                 f"on {device}; AMP {_amp_text(cfg.amp, amp_dtype, device)}; stages "
+                 + ", ".join(f"{s.name} ({s.steps})" for s in stages))
     if state is not None:
         rng_states = state.get("rng") or []
         if len(rng_states) == dist_info.world_size:
             ckpt_io.restore_rng(rng_states[dist_info.rank])
         elif rng_states:
             ckpt_io.restore_rng(rng_states[0])
-    best: dict[str, dict[str, float]] = dict(state.get("best", {})) if state is not None else {}
 
     sampler = StreamBatchSampler(len(train_ds), cfg.batch_size, seed=cfg.seed, rank=dist_info.rank,
                                  world_size=dist_info.world_size, start=global_step,
@@ -675,184 +920,43 @@ def _train(cfg: AnyTrainConfig, resuming: bool, run: Path, dist_info: DistInfo) 
     )
     batches = iter(loader)
     stage_index, stage_step = locate_step(stages, global_step)
-    steps_this_run = 0
     bar = None
     if progress:
         from tqdm import tqdm
 
         bar = tqdm(total=total_steps, initial=global_step, desc="training", unit="step", dynamic_ncols=True)
-
-    def save(stage_k: int, stage_done: int, optimizer: torch.optim.Optimizer, scaler: Any) -> None:
-        rng_all = _gather_objects(ckpt_io.capture_rng(), dist_info)
-        if dist_info.is_main:
-            payload = {
-                "network": cfg.network,
-                "arch": json.dumps(cfg.arch_config().to_dict()),
-                "preset": cfg.preset,
-                "step": global_step,
-                "stage_index": stage_k,
-                "stage_name": stages[stage_k].name,
-                "stage_step": stage_done,
-                "next_batch": global_step,
-                "model": {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()},
-                "optimizer": optimizer.state_dict(),
-                "scaler": scaler.state_dict() if scaler is not None else None,
-                "rng": rng_all,
-                "best": best,
-                "world_size": dist_info.world_size,
-                "config": json.dumps(config_to_dict(cfg)),
-            }
-            ckpt_io.save_checkpoint(ckpt_io.step_checkpoint_path(run, global_step), payload)
-            ckpt_io.prune_checkpoints(run, cfg.keep_checkpoints)
-        _barrier(dist_info)
-
     stopped = False
-    calibrated_at: int | None = None  # global step at which the BatchNorm statistics were last re-estimated
     try:
         with _StopFlag() as stop_flag:
+            steps_this_run = [0]
             for k in range(stage_index, len(stages)):
-                stage = stages[k]
-                done_in_stage = stage_step if k == stage_index else 0
-                if done_in_stage == 0 and stage.init_from_best:
-                    best_path = ckpt_io.best_checkpoint_path(run, stage.init_from_best)
-                    if best_path.is_file():
-                        model.load_state_dict(ckpt_io.load_checkpoint(best_path)["model"])
-                        calibrated_at = None  # other weights: their statistics are re-estimated below
-                        _log(f"  stage {stage.name}: starting from {best_path}", dist_info)
-                    else:
-                        _log(f"  stage {stage.name}: no {best_path.name} (stage {stage.init_from_best} was not "
-                             "validated); continuing from the current weights", dist_info)
-                params = apply_stage(model, stage, freeze_bn=cfg.freeze_bn)
-                optimizer = make_optimizer(params, stage, cfg.betas, cfg.weight_decay)
-                scaler = torch.amp.GradScaler(device.type) if use_scaler else None
-                if state is not None and done_in_stage > 0 and int(state.get("stage_index", -1)) == k:
-                    optimizer.load_state_dict(state["optimizer"])
-                    if scaler is not None and state.get("scaler"):
-                        scaler.load_state_dict(state["scaler"])
-                objective = make_objective(model, cfg.network, two_way=getattr(cfg, "two_way", True),
-                                           warp=stage.warp, amp_dtype=amp_dtype,
-                                           cost_loss_weight=cfg.cost_loss_weight)
-                wrapped: torch.nn.Module = objective
-                if dist_info.enabled:
-                    from torch.nn.parallel import DistributedDataParallel
-
-                    wrapped = DistributedDataParallel(
-                        objective, device_ids=[device.index] if device.type == "cuda" else None,
-                        static_graph=True,  # same parameters used every step; finds the unused ones (FPN top conv)
-                    )
-                _log(f"  stage {stage.name}: {trainable_count(params):,} trainable parameters, lr {stage.lr:g}, "
-                     f"steps {done_in_stage}/{stage.steps}" + (f", warp {stage.warp}" if cfg.network == "fusion"
-                                                              else ""), dist_info)
-                set_train_mode(model, stage, freeze_bn=cfg.freeze_bn)
-                if (cfg.bn_recalibration_batches and done_in_stage == 0 and calibrated_at != global_step
-                        and set(stage.trainable) != set(MODULE_GROUPS)):
-                    n = recalibrate_bn(objective, train_ds, cfg, device)  # frozen modules run in eval mode
-                    calibrated_at = global_step
-                    _log(f"  stage {stage.name}: BatchNorm statistics re-estimated over {n} batches", dist_info)
-                t_last = time.perf_counter()
-                for s in range(done_in_stage, stage.steps):
-                    lr_now = stage_lr(stage, s, cfg.lr_schedule, cfg.warmup_steps, cfg.lr_min_factor)
-                    for group in optimizer.param_groups:
-                        group["lr"] = lr_now
-                    batch = _to_device(next(batches), device)
-                    loss, info = wrapped(batch["images"], batch["depths"], batch["world_T_cam"], batch["K"],
-                                         _flips(cfg, global_step, dist_info.rank))
-                    loss_value = float(loss.detach())
-                    nonfinite = 0.0 if math.isfinite(loss_value) else 1.0
-                    stop_now, any_nonfinite = _all_reduce_max([float(stop_flag.requested), nonfinite], dist_info,
-                                                              device)
-                    if any_nonfinite:
-                        raise TrainingError(
-                            f"the loss became non-finite at step {global_step + 1} (stage {stage.name}); the newest "
-                            f"checkpoint in {ckpt_io.checkpoint_dir(run)} is from before it"
-                        )
-                    optimizer.zero_grad(set_to_none=True)
-                    if scaler is not None:
-                        scaler.scale(loss).backward()
-                        if cfg.grad_clip is not None:
-                            scaler.unscale_(optimizer)
-                            torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
-                        scaler.step(optimizer)
-                        scaler.update()
-                    else:
-                        loss.backward()
-                        if cfg.grad_clip is not None:
-                            torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
-                        optimizer.step()
-                    global_step += 1
-                    steps_this_run += 1
-                    stage_done = s + 1
-                    if bar is not None:
-                        bar.update(1)
-                        bar.set_postfix(stage=stage.name, loss=f"{loss_value:.4f}")
-
-                    if global_step % cfg.log_every == 0 or stage_done == stage.steps:
-                        count = float(info["l1_inv_count"])
-                        l1 = float(info["l1_inv_sum"]) / count if count > 0 else float("nan")
-                        loss_mean, l1_mean = _all_reduce_mean([loss_value, l1], dist_info, device)
-                        now = time.perf_counter()
-                        log.scalars(global_step, {"train/loss": loss_mean, "train/l1_inv_full": l1_mean,
-                                                  "train/lr": lr_now, "train/sec_per_step": now - t_last},
-                                    {"split": "train", "stage": stage.name, "loss": loss_mean, "l1_inv_full": l1_mean,
-                                     "lr": lr_now})
-                        t_last = now
-                    if cfg.preview_every and global_step % cfg.preview_every == 0 and dist_info.is_main:
-                        log.image(f"preview/{stage.name}", preview_image(
-                            batch["images"][0, -1], batch["depths"][0, -1], info["depth"][0]), global_step)
-
-                    end_of_stage = stage_done == stage.steps
-                    validating = val_ds is not None and (
-                        (cfg.val_every and global_step % cfg.val_every == 0) or end_of_stage)
-                    if cfg.bn_recalibration_batches and (validating or end_of_stage):
-                        recalibrate_bn(objective, train_ds, cfg, device)  # on every process: same batches
-                        calibrated_at = global_step
-                    if validating:
-                        if dist_info.is_main:
-                            model.eval()
-                            metrics = validate(objective, val_ds, cfg, device, progress)
-                            log.scalars(global_step, {f"val/{k2}": v for k2, v in metrics.items()},
-                                        {"split": "val", "stage": stage.name, **metrics})
-                            previous = best.get(stage.name)
-                            if math.isfinite(metrics["loss"]) and (previous is None or
-                                                                   metrics["loss"] < previous["loss"]):
-                                best[stage.name] = {"loss": metrics["loss"], "step": global_step,
-                                                    "abs_inv": metrics.get("abs_inv", float("nan"))}
-                                ckpt_io.save_checkpoint(ckpt_io.best_checkpoint_path(run, stage.name), {
-                                    "network": cfg.network, "arch": json.dumps(cfg.arch_config().to_dict()),
-                                    "preset": cfg.preset, "step": global_step, "stage_name": stage.name,
-                                    "model": {k2: v.detach().cpu() for k2, v in model.state_dict().items()},
-                                    "val": metrics,
-                                })
-                            set_train_mode(model, stage, freeze_bn=cfg.freeze_bn)
-                        best = _gather_objects(best, dist_info)[0]
-                        _barrier(dist_info)
-
-                    stop = bool(stop_now) or (cfg.stop_after is not None and steps_this_run >= cfg.stop_after)
-                    if global_step % cfg.ckpt_every == 0 or end_of_stage or stop:
-                        save(k, stage_done, optimizer, scaler)
-                    if stop:
-                        stopped = True
-                        break
+                stopped = trainer.run_stage(k, stage_step if k == stage_index else 0, batches, stop_flag, bar,
+                                            steps_this_run)
                 if stopped:
+                    trainer.info(f"stopped at step {trainer.global_step}/{total_steps}; continue with --resume "
+                                 f"--out {run}")
                     break
-                del wrapped
-            if stopped:
-                _log(f"stopped at step {global_step}/{total_steps}; continue with --resume --out {run}", dist_info)
     finally:
         if bar is not None:
             bar.close()
         log.close()
         del batches
 
-    if dist_info.enabled and cfg.verify_replicas:
-        sums = _gather_objects(parameter_checksum(model), dist_info)
-        if dist_info.is_main:
-            write_json_atomic(run / "replicas.json", {"step": global_step, "checksums": sums,
-                                                      "identical": len(set(sums)) == 1})
-        if len(set(sums)) != 1:
-            raise TrainingError(f"the {dist_info.world_size} replicas' parameters differ at step {global_step} "
-                                f"(see {run / 'replicas.json'})")
+    _verify_replicas(cfg, run, model, trainer.global_step, dist_info)
     if not stopped:
-        _log(f"finished {global_step} steps; export the weights with: videomvs export-weights {run} --out FILE",
-             dist_info)
+        trainer.info(f"finished {trainer.global_step} steps; export the weights with: videomvs export-weights "
+                     f"{run} --out FILE")
     return run
+
+
+def _verify_replicas(cfg: AnyTrainConfig, run: Path, model: torch.nn.Module, step: int,
+                     dist_info: DistInfo) -> None:
+    """Under torchrun: write every process's parameter checksum to replicas.json; error if any differs."""
+    if not (dist_info.enabled and cfg.verify_replicas):
+        return
+    sums = _gather_objects(parameter_checksum(model), dist_info)
+    if dist_info.is_main:
+        write_json_atomic(run / "replicas.json", {"step": step, "checksums": sums, "identical": len(set(sums)) == 1})
+    if len(set(sums)) != 1:
+        raise TrainingError(f"the {dist_info.world_size} replicas' parameters differ at step {step} "
+                            f"(see {run / 'replicas.json'})")
