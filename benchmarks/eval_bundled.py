@@ -3,10 +3,14 @@
 HoloLens scene, next to constant-depth predictors; prints markdown tables and writes them to --out.
 
     .venv/bin/python benchmarks/eval_bundled.py [--pair W] [--fusion W] [--size WxH] [--device cuda] [--out DIR]
+    .venv/bin/python benchmarks/eval_bundled.py --set v1=PAIR1,FUSION1 --set v2=PAIR2,FUSION2 [--worlds procedural rooms]
 
-Held-out synthetic scenes use seeds ≥ 900000 (training uses seeds below 1000 and validation 1000000+). The HoloLens
-scene is never used for training or tuning. Constant baselines: every pixel at the median ground-truth depth of its
-own frame (an oracle scale), and at the median over the whole scene.
+Held-out synthetic scenes use seeds ≥ 900000 (training uses seeds below 1000 and validation 1000000+), of each world
+in ``--worlds``. The HoloLens scene and the ICL-NUIM living room are never used for training or tuning. Constant
+baselines: every pixel at the median ground-truth depth of its own frame (an oracle scale), and at the median over
+the whole scene. ``--set NAME=W[,W…]`` (repeatable) measures several sets of weights side by side (rows
+"NAME pair", "NAME fusion"; each file's network is read from its metadata); without it, --pair and --fusion (default:
+the bundled files) are the one set.
 """
 
 from __future__ import annotations
@@ -30,13 +34,29 @@ from videomvs.online import OnlineDepthPredictor, predict_scene  # noqa: E402
 from videomvs.weights import load_weights  # noqa: E402
 
 
-def synthetic_scene(seed: int, frames: int, cache: Path) -> Path:
+def synthetic_scene(seed: int, frames: int, cache: Path, world: str = "procedural") -> Path:
     from videomvs.synthetic import SyntheticConfig, write_scene
 
-    path = cache / f"heldout-seed{seed}-{frames}f"
+    path = cache / (f"heldout-seed{seed}-{frames}f" if world == "procedural" else f"heldout-{world}-seed{seed}-{frames}f")
     if not (path / "poses.txt").is_file():
-        write_scene(SyntheticConfig(seed=seed, n_frames=frames, width=320, height=256), path, progress=False)
+        write_scene(SyntheticConfig(seed=seed, n_frames=frames, width=320, height=256, world=world), path,
+                    progress=False)
     return path
+
+
+def weight_sets(args: argparse.Namespace) -> dict[str, dict[str, Path]]:
+    """``{set name: {network: weights path}}`` from ``--set`` (or ``--pair``/``--fusion``)."""
+    from videomvs.weights import read_metadata
+
+    if not args.set:
+        return {"": {net: resolve_weights(getattr(args, net), net)[0] for net in ("pair", "fusion")}}
+    sets: dict[str, dict[str, Path]] = {}
+    for spec in args.set:
+        name, _, paths = spec.partition("=")
+        if not name or not paths:
+            raise SystemExit(f"--set wants NAME=W[,W...], got {spec!r}")
+        sets[name] = {read_metadata(p)["network"]: Path(p) for p in paths.split(",")}
+    return sets
 
 
 def evaluate(weights: Path, scene_dir: Path, size: tuple[int, int], max_frames: int | None,
@@ -76,6 +96,11 @@ def main() -> int:
     ap.add_argument("--size", default=None, help="network input WxH (default: each weights file's stored input size)")
     ap.add_argument("--hololens", type=Path, default=REPO.parent / "shared" / "data" / "hololens-000")
     ap.add_argument("--hololens-frames", type=int, default=None, help="first N HoloLens frames (default: all)")
+    ap.add_argument("--iclnuim", type=Path, default=REPO.parent / "shared" / "data" / "iclnuim-livingroom1",
+                    help="the ICL-NUIM living room (skipped when missing)")
+    ap.add_argument("--set", action="append", default=[], help="NAME=W[,W...]: a set of weights (repeatable)")
+    ap.add_argument("--worlds", nargs="*", default=["procedural"], choices=["procedural", "rooms"],
+                    help="worlds of the held-out synthetic scenes")
     ap.add_argument("--synthetic-seeds", type=int, nargs="*", default=[900000, 900001, 900002])
     ap.add_argument("--synthetic-frames", type=int, default=200)
     ap.add_argument("--cache", type=Path, default=REPO / ".cache" / "eval-bundled")
@@ -85,27 +110,34 @@ def main() -> int:
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
-    resolved = {net: resolve_weights(getattr(args, net), net) for net in ("pair", "fusion")}
-    weights = {net: r[0] for net, r in resolved.items()}
-    sizes = {net: parse_size(args.size or default_input_size(r[2])) for net, r in resolved.items()}
-    if len(set(sizes.values())) != 1:
-        raise SystemExit(f"the pair and fusion weights want different input sizes {sizes}; pass --size")
-    size = sizes["pair"]
-    datasets = {f"synthetic-{s}": synthetic_scene(s, args.synthetic_frames, args.cache) for s in args.synthetic_seeds}
+    sets = weight_sets(args)
+    wanted = {net: parse_size(args.size or default_input_size(resolve_weights(w, net)[2]))
+              for ws in sets.values() for net, w in ws.items()}
+    sizes = set(wanted.values())
+    if len(sizes) != 1:
+        raise SystemExit(f"the weights want different input sizes {sorted(sizes)}; pass --size")
+    size = sizes.pop()
+    datasets = {(f"synthetic-{s}" if world == "procedural" else f"synthetic-{world}-{s}"):
+                synthetic_scene(s, args.synthetic_frames, args.cache, world)
+                for world in args.worlds for s in args.synthetic_seeds}
     datasets["hololens-000"] = args.hololens
-    out: dict = {"size": list(size), "weights": {k: str(v) for k, v in weights.items()}, "scenes": {}}
-    md = [f"Network input {size[0]}×{size[1]}; weights: " + ", ".join(f"{k} = `{v.name}`" for k, v in weights.items())]
-    pooled: dict[str, dict[str, list]] = {"synthetic": {}, "hololens-000": {}}
+    if args.iclnuim.is_dir():
+        datasets["iclnuim-livingroom1"] = args.iclnuim
+    out: dict = {"size": list(size), "weights": {f"{k} {n}".strip(): str(w) for k, ws in sets.items()
+                                                  for n, w in ws.items()}, "scenes": {}}
+    md = [f"Network input {size[0]}×{size[1]}; weights: " + ", ".join(f"{k} = `{Path(v).name}`"
+                                                                      for k, v in out["weights"].items())]
     for name, path in datasets.items():
         frames = args.hololens_frames if name == "hololens-000" else None
-        res = {net: evaluate(w, path, size, frames, args.device) for net, w in weights.items()}
+        res = {f"{k} {net}".strip(): evaluate(w, path, size, frames, args.device)
+               for k, ws in sets.items() for net, w in sorted(ws.items(), reverse=True)}
         out["scenes"][name] = res
-        rows = {"pair": res["pair"]["model"], "fusion": res["fusion"]["model"],
-                "constant (frame median GT)": res["fusion"]["const_frame_median"],
-                "constant (scene median GT)": res["fusion"]["const_scene_median"]}
-        kf = res["fusion"]["n_keyframes"]
-        md.append(table(f"{name} ({kf} keyframes; {res['fusion']['seconds'] / max(kf, 1):.2f} s per fusion keyframe)",
-                        rows))
+        rows = {row: r["model"] for row, r in res.items()}
+        last = list(res.values())[-1]
+        rows["constant (frame median GT)"] = last["const_frame_median"]
+        rows["constant (scene median GT)"] = last["const_scene_median"]
+        md.append(table(f"{name} ({last['n_keyframes']} keyframes; {last['seconds'] / max(last['n_keyframes'], 1):.2f} "
+                        f"s per keyframe of {list(res)[-1]})", rows))
         print(md[-1], "\n", flush=True)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "results.json").write_text(json.dumps(out, indent=2))
