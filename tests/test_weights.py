@@ -170,3 +170,24 @@ def test_network_input_size_is_the_one_rule():
             network_input_size({"provenance": {"input_size": bad}})
     with pytest.raises(WeightsError, match="unknown network 'triple'"):
         resolve_weights(None, "triple")
+
+
+def test_fp16_export_keeps_tensors_that_would_overflow(tmp_path):
+    """A BatchNorm fed by large inputs (a cost volume of large features) has a running variance beyond float16's
+    range: stored as float16 it would become inf and every prediction NaN, so it stays float32."""
+    from safetensors import safe_open
+
+    torch.manual_seed(0)
+    model = build_network("pair", hyper_channels=4, n_planes=8).eval()
+    bn_name, bn = next((n, m) for n, m in model.named_modules() if isinstance(m, torch.nn.BatchNorm2d)
+                       and n.startswith("encoder"))
+    bn.running_var.fill_(7.7e11)
+    path = save_weights(model, tmp_path / "h.safetensors", provenance={}, dtype=torch.float16)
+    name = f"{bn_name}.running_var"
+    with safe_open(str(path), "pt") as f:
+        assert f.get_tensor(name).dtype == torch.float32
+        assert f.get_tensor("decoder.head_full.0.weight").dtype == torch.float16
+    loaded = load_weights(path)
+    assert torch.equal(dict(loaded.state_dict())[name], bn.running_var)
+    image = torch.rand(1, 3, 64, 64)
+    assert all(torch.isfinite(t).all() for t in loaded.features(image))

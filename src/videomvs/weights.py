@@ -53,10 +53,13 @@ def save_weights(
         model: a :class:`PairNet` or :class:`FusionNet`.
         path: destination ``.safetensors``.
         provenance: JSON-serialisable description of where the weights come from.
-        dtype: optional floating dtype to store (e.g. ``torch.float16``); integer buffers are kept.
+        dtype: optional floating dtype to store (e.g. ``torch.float16``); integer buffers are kept, and so is the
+            dtype of a tensor that would not survive the cast (a value outside the dtype's range, such as the
+            BatchNorm running variance of a layer whose inputs are large: it would become inf and the network NaN).
     Returns:
         The written path.
     """
+    import torch
     from safetensors.torch import save_file
 
     from videomvs.io_utils import atomic_path
@@ -65,7 +68,9 @@ def save_weights(
     for key, value in model.state_dict().items():
         value = value.detach().to("cpu")
         if dtype is not None and value.is_floating_point():
-            value = value.to(dtype)
+            cast = value.to(dtype)
+            if bool(torch.isfinite(cast).all()) or not bool(torch.isfinite(value).all()):
+                value = cast
         state[key] = value.contiguous()
     metadata = {
         "format": FORMAT,
