@@ -28,6 +28,7 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "demo": ("videomvs.commands.demo", "DemoConfig", "generate a synthetic scene, predict, write pictures and metrics"),
     "predict": ("videomvs.commands.predict", "PredictConfig", "predict depth maps for a scene, online"),
     "evaluate": ("videomvs.commands.evaluate", "EvaluateConfig", "recompute metrics of saved predictions"),
+    "adapt": ("videomvs.commands.adapt", "AdaptConfig", "fine-tune weights on one scene, self-supervised (no ground truth)"),
     "keyframes": ("videomvs.commands.keyframes", "KeyframesConfig", "write an official-format keyframe index file"),
     "bench": ("videomvs.commands.bench", "BenchConfig", "time the online step per stage"),
     "import-official": ("videomvs.commands.import_official", "ImportOfficialConfig", "convert official DeepVideoMVS weights to safetensors"),
@@ -39,6 +40,7 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "video": ("videomvs.commands.video", "VideoConfig", "write an mp4 of input | prediction | ground truth | error"),
     "train": ("videomvs.commands.train", "TrainConfig", "train the pair or fusion network"),
     "export-weights": ("videomvs.commands.export_weights", "ExportWeightsConfig", "export a training run to safetensors weights"),
+    "export-onnx": ("videomvs.commands.export_onnx", "ExportOnnxConfig", "export the networks of one online step as ONNX graphs"),
 }
 
 EXIT_ERROR = 2

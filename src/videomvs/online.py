@@ -299,7 +299,7 @@ class OnlineDepthPredictor:
         if nonfinite_pose not in ("lost", "error"):
             raise ValueError(f"nonfinite_pose must be 'lost' or 'error', got {nonfinite_pose!r}")
         self.model = for_inference(model, dtype)
-        self.is_fusion = isinstance(model, FusionNet)
+        self.is_fusion = isinstance(model, FusionNet) or getattr(model, "network_name", None) == "fusion"
         self.device = torch.device(device)
         self.dtype = dtype
         self.geometry_dtype = full_dtype(dtype)

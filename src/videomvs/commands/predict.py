@@ -73,6 +73,25 @@ class PredictConfig:
     overwrite: bool = False
     """Write into a non-empty --out that no earlier ``videomvs predict`` wrote (it has no .videomvs-predict.json):
     files named like predict's outputs are replaced, other files are kept. Without it such a folder is refused."""
+    backend: Literal["torch", "onnxruntime"] = "torch"
+    """Where the networks run: PyTorch, or onnxruntime on the ONNX graphs of --onnx (the same online pipeline:
+    keyframe buffer, fusion state, measurement feature cache; docs/deployment.md)."""
+    onnx: Path | None = None
+    """Folder written by ``videomvs export-onnx`` (with --backend onnxruntime). Its network, network size and weights
+    are used; --network, --size and --weights, when given, must match them."""
+    adapt: Literal["off", "online"] = "off"
+    """online: adapt the network to the scene while streaming, self-supervised (photometric reprojection of the
+    measurement frames; no ground truth): each keyframe is predicted, an Adam step is taken on it and one earlier
+    keyframe, and it is decoded again with the updated weights before it is written; a loss-spike guard restores
+    the last good weights (docs/adaptation.md). float32/float64, online buffer only."""
+    adapt_params: Literal["all", "decoder-cell", "norm"] = "decoder-cell"
+    """With --adapt online: which parameters learn (decoder-cell: decoder and recurrent cell, the cheapest)."""
+    adapt_lr: float = 3e-4
+    """With --adapt online: Adam learning rate, decaying as lr / (1 + updates / 20)."""
+    adapt_every: int = 1
+    """With --adapt online: adapt on every N-th keyframe (N > 1 lowers the cost per keyframe)."""
+    adapt_steps: int = 1
+    """With --adapt online: Adam steps per adapted keyframe (2 adapts more, at about twice the cost)."""
 
 
 PREDICT_OUTPUTS = ("predictions.npz", "depth", "preview", "keyframes.txt", "config.json", "metrics.json")
@@ -94,6 +113,14 @@ def run(cfg: PredictConfig) -> int:
         raise ConfigError(f"--measurement-frames must be at least 1, got {cfg.measurement_frames}")
     if cfg.max_frames is not None and cfg.max_frames < 2:
         raise ConfigError(f"--max-frames must be at least 2, got {cfg.max_frames}")
+    if cfg.backend == "onnxruntime":
+        _check_onnx_options(cfg)
+    elif cfg.onnx is not None:
+        raise ConfigError("--onnx DIR runs the networks on onnxruntime: add --backend onnxruntime")
+    if cfg.adapt != "off":
+        from videomvs.adapt import check_predict_adapt
+
+        check_predict_adapt(cfg)
     refuse_overlap(cfg.out, scene=cfg.scene)
     rerun_in_out = None  # the recording's path relative to --out when it is written inside it
     if cfg.rerun is not None:
@@ -132,19 +159,27 @@ def _predict_into(cfg: PredictConfig, folder: Path, rerun_path: Path | None) -> 
         )
     if cfg.device == "cuda" and not torch.cuda.is_available():
         raise ConfigError("--device cuda was requested but torch sees no CUDA device")
-    weights_path, network, meta = resolve_weights(cfg.weights, cfg.network)
-    size = parse_size(cfg.size or default_input_size(meta))
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
 
     # model
     dtype = torch_dtype(cfg.dtype)
-    model = load_weights(weights_path, device=cfg.device, dtype=full_dtype(dtype))
-    print(f"weights: {describe_weights(weights_path, meta)}")
+    if cfg.backend == "onnxruntime":
+        model, weights_path, network, meta, size = _onnx_network(cfg)
+    else:
+        weights_path, network, meta = resolve_weights(cfg.weights, cfg.network)
+        size = parse_size(cfg.size or default_input_size(meta))
+        model = load_weights(weights_path, device=cfg.device, dtype=full_dtype(dtype))
+        print(f"weights: {describe_weights(weights_path, meta)}")
     predictor = OnlineDepthPredictor(
         model, scene.K, scene.image_size, network_size=size, n_measurement=cfg.measurement_frames, crop=cfg.crop,
         device=cfg.device, dtype=dtype,
     )
+    stepper = predictor  # what predict_scene streams through (with --adapt online, an adapting wrapper)
+    if cfg.adapt == "online":
+        from videomvs.adapt import online_adapter_for
+
+        stepper = online_adapter_for(predictor, cfg)
     recording = writer = None
     if rerun_path is not None:
         from videomvs.viz.rerun_log import log_frame, log_trajectory, open_recording
@@ -159,7 +194,7 @@ def _predict_into(cfg: PredictConfig, folder: Path, rerun_path: Path | None) -> 
         writer = PredictionWriter(folder, scene, predictor, n_measurement=cfg.measurement_frames,
                                   max_depth=cfg.max_depth)
         t0 = time.perf_counter()
-        for pred in predict_scene(predictor, scene, index_lines=index_lines, max_frames=cfg.max_frames,
+        for pred in predict_scene(stepper, scene, index_lines=index_lines, max_frames=cfg.max_frames,
                                   progress=cfg.progress):
             writer.add(pred)
             if recording is not None:
@@ -183,6 +218,10 @@ def _predict_into(cfg: PredictConfig, folder: Path, rerun_path: Path | None) -> 
         resolved = {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()}
         resolved.update({"weights_resolved": str(weights_path), "network_resolved": network, "size_wh": list(size),
                          "weights_metadata": {"arch": meta["arch"], "provenance": meta["provenance"]}})
+        if cfg.backend == "onnxruntime":
+            resolved["onnx_manifest"] = {k: v for k, v in model.manifest.to_dict().items() if k != "graphs"}
+        if stepper is not predictor:
+            resolved["online_adaptation"] = {"settings": stepper.settings.to_dict(), **stepper.stats.to_dict()}
         from videomvs.io_utils import write_json_atomic
 
         write_json_atomic(folder / "config.json", resolved)
@@ -202,6 +241,38 @@ def _predict_into(cfg: PredictConfig, folder: Path, rerun_path: Path | None) -> 
             recording.close(keep=False)
         raise
     return {"keyframes": writer.count, "metrics": metrics is not None}
+
+
+def _check_onnx_options(cfg: PredictConfig) -> None:
+    """``--backend onnxruntime``: onnxruntime installed, the folder's manifest readable, and the options fitting the
+    graphs (network, size, measurement frames, weights) — checked before any output exists."""
+    from videomvs.deploy import require_onnxruntime
+    from videomvs.deploy.manifest import read_manifest
+    from videomvs.deploy.runtime import check_run_options
+
+    if cfg.onnx is None:
+        raise ConfigError("--backend onnxruntime needs --onnx DIR (a folder written by `videomvs export-onnx`)")
+    if cfg.dtype != "float32":
+        raise ConfigError(f"--dtype {cfg.dtype} is for the torch backend: the onnxruntime backend runs the graphs "
+                          "in the precision they were exported in (videomvs export-onnx --dtype); leave --dtype out")
+    if cfg.device != "cpu":
+        raise ConfigError("--backend onnxruntime runs on onnxruntime's CPU provider: leave --device out")
+    require_onnxruntime()
+    size = parse_size(cfg.size) if cfg.size is not None else None
+    check_run_options(read_manifest(cfg.onnx, verify_files=True), cfg.onnx, network=cfg.network,
+                      network_size=size, measurement_frames=cfg.measurement_frames, weights=cfg.weights)
+
+
+def _onnx_network(cfg: PredictConfig):
+    """The onnxruntime network of ``--onnx`` (graph files verified), with what ``predict`` records of weights:
+    ``(network, weights name, network name, metadata, network size)``."""
+    from videomvs.deploy.manifest import manifest_summary
+    from videomvs.deploy.runtime import OnnxNetwork
+
+    model = OnnxNetwork(cfg.onnx, threads=cfg.threads, verify_files=False)  # verified by _check_onnx_options
+    print(f"graphs: {cfg.onnx} ({manifest_summary(model.manifest)})")
+    manifest = model.manifest
+    return model, manifest.weights.get("file"), manifest.network, model.weights_metadata, manifest.network_size
 
 
 def _crop(image, crop_x: int, crop_y: int):

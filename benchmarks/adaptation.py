@@ -1,0 +1,194 @@
+#!/usr/bin/env python3
+"""Self-supervised scene adaptation, measured: abs-rel and δ<1.25 before and after, offline and online.
+
+    .venv/bin/python benchmarks/adaptation.py --out runs/adaptation [--scenes hololens-000 synthetic-900000 ...]
+
+For every scene: the weights as they are (``before``), after ``videomvs adapt``'s engine (``offline``, then
+predicted with the adapted weights), and streamed with online adaptation (``online``,
+:class:`videomvs.adapt.OnlineAdapter` as ``predict --adapt online``). Adaptation reads the scene through
+:func:`videomvs.adapt.load_scene_without_depth`; the ground truth is read only afterwards, to score the predictions
+(official metrics, :mod:`videomvs.metrics`). Writes ``OUT/adaptation.json`` (means, per-keyframe abs-rel, timings,
+settings) and ``OUT/adaptation.png`` (abs-rel along each scene's sequence, a running mean over 15 keyframes).
+
+Scenes: ``hololens-000`` and ``iclnuim-livingroom1`` from ``../shared/data``; ``synthetic-SEED`` (procedural) and
+``synthetic-rooms-SEED`` held-out synthetic scenes (seeds 9000xx; training used seeds below 1000), rendered once
+into ``--cache`` at 320×256.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "src"))
+
+from videomvs.adapt import (  # noqa: E402
+    AdaptSettings, OnlineAdapter, OnlineAdaptSettings, adapt_model, load_scene_without_depth,
+)
+from videomvs.data.scene import load_scene  # noqa: E402
+from videomvs.metrics import depth_metrics, mean_metrics  # noqa: E402
+from videomvs.online import OnlineDepthPredictor, predict_scene  # noqa: E402
+from videomvs.train.selfsup import SelfSupWeights  # noqa: E402
+from videomvs.weights import load_weights, network_input_size, resolve_weights  # noqa: E402
+
+SHARED = REPO.parent / "shared" / "data"
+
+
+def scene_path(name: str, cache: Path, frames: int) -> Path:
+    """The folder of a named scene (synthetic ones are rendered into ``cache`` on first use)."""
+    if not name.startswith("synthetic-"):
+        return SHARED / name
+    from videomvs.synthetic import SyntheticConfig, write_scene
+
+    world, seed = ("rooms", int(name.rsplit("-", 1)[1])) if "rooms" in name else ("procedural", int(name.split("-")[1]))
+    path = cache / f"{name}-{frames}f"
+    if not (path / "poses.txt").is_file():
+        write_scene(SyntheticConfig(seed=seed, n_frames=frames, width=320, height=256, world=world), path,
+                    progress=False)
+    return path
+
+
+def run_predictions(model, scene, size, adapter_settings: OnlineAdaptSettings | None = None,
+                    max_frames: int | None = None) -> dict:
+    """Predict the scene online (optionally adapting), score each keyframe; returns means, per-keyframe, timing."""
+    predictor = OnlineDepthPredictor(model, scene.K, scene.image_size, network_size=size)
+    stepper = predictor if adapter_settings is None else OnlineAdapter(predictor, adapter_settings)
+    rows, names, seconds = [], [], 0.0
+    start = time.perf_counter()
+    for pred in predict_scene(stepper, scene, max_frames=max_frames, progress=False):
+        seconds += time.perf_counter() - start
+        rows.append(depth_metrics(pred.depth_hw, scene.depth(pred.index)))  # scoring only, after the prediction
+        names.append(pred.name)
+        start = time.perf_counter()
+    seconds += time.perf_counter() - start
+    out = {"mean": mean_metrics(rows), "abs_rel": [r["abs_rel"] for r in rows], "names": names,
+           "n_keyframes": len(rows), "seconds": seconds, "ms_per_keyframe": 1000 * seconds / max(len(rows), 1)}
+    if adapter_settings is not None:
+        out["online"] = stepper.stats.to_dict()
+        out["online"]["losses"] = stepper.stats.losses
+    return out
+
+
+def measure_scene(name: str, path: Path, args) -> dict:
+    weights, _, meta = resolve_weights(args.weights, None)
+    size = network_input_size(meta)
+    scored = load_scene(path, check_files=False, max_frames=args.max_frames)
+    result: dict = {"path": str(path)}
+    modes = args.modes
+    if "before" in modes:
+        result["before"] = run_predictions(load_weights(weights), scored, size, max_frames=args.max_frames)
+        print(f"{name} before: abs_rel {result['before']['mean']['abs_rel']:.4f} "
+              f"({result['before']['ms_per_keyframe']:.0f} ms/kf)", flush=True)
+    if "offline" in modes:
+        model = load_weights(weights)
+        settings = AdaptSettings(steps=args.steps, lr=args.lr, params=args.params, subsequence=args.subsequence,
+                                 amp=args.amp, loss=SelfSupWeights(smoothness=args.smoothness,
+                                                                   consistency=args.consistency, scales=args.scales))
+        report = adapt_model(model, load_scene_without_depth(path, max_frames=args.max_frames), settings,
+                             network_size=size, progress=False)
+        result["offline"] = run_predictions(model, scored, size, max_frames=args.max_frames)
+        result["offline"]["adapt"] = report.to_dict()
+        result["offline"]["settings"] = settings.to_dict()
+        print(f"{name} offline: abs_rel {result['offline']['mean']['abs_rel']:.4f} (adapt {report.seconds:.0f} s, "
+              f"loss {report.loss_before:.4f} -> {report.loss_after:.4f})", flush=True)
+    if "online" in modes:
+        settings = OnlineAdaptSettings(params=args.online_params, lr=args.online_lr, steps=args.online_steps,
+                                       every=args.online_every, replay=args.online_replay, amp=args.amp,
+                                       redecode=args.online_redecode,
+                                       loss=SelfSupWeights(smoothness=args.smoothness, scales=args.online_scales))
+        result["online"] = run_predictions(load_weights(weights), scored, size, settings, max_frames=args.max_frames)
+        result["online"]["settings"] = settings.to_dict()
+        o = result["online"]
+        print(f"{name} online: abs_rel {o['mean']['abs_rel']:.4f} ({o['ms_per_keyframe']:.0f} ms/kf, "
+              f"{o['online']['restores']} restores)", flush=True)
+    return result
+
+
+def running_mean(values, k: int = 15) -> np.ndarray:
+    v = np.asarray(values, dtype=np.float64)
+    if len(v) < k:
+        return v
+    c = np.cumsum(np.insert(v, 0, 0.0))
+    head = c[1:k] / np.arange(1, k)
+    return np.concatenate([head, (c[k:] - c[:-k]) / k])
+
+
+def plot(results: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(results)
+    fig, axes = plt.subplots(len(names), 1, figsize=(8, 2.6 * len(names)), squeeze=False)
+    for ax, name in zip(axes[:, 0], names):
+        for mode, colour in (("before", "tab:grey"), ("offline", "tab:blue"), ("online", "tab:orange")):
+            if mode in results[name]:
+                r = results[name][mode]
+                ax.plot(running_mean(r["abs_rel"]), color=colour,
+                        label=f"{mode} (mean {r['mean']['abs_rel']:.3f})")
+        ax.set_title(f"{name}: abs-rel per keyframe (running mean over 15)")
+        ax.set_xlabel("keyframe")
+        ax.set_ylabel("abs-rel")
+        ax.legend(fontsize=8)
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--scenes", nargs="*", default=["hololens-000", "iclnuim-livingroom1", "synthetic-900000",
+                                                     "synthetic-900001", "synthetic-rooms-900000"])
+    ap.add_argument("--modes", nargs="*", default=["before", "offline", "online"])
+    ap.add_argument("--weights", type=Path, default=None, help="default: the bundled fusion weights")
+    ap.add_argument("--max-frames", type=int, default=None)
+    ap.add_argument("--synthetic-frames", type=int, default=200)
+    ap.add_argument("--cache", type=Path, default=REPO / ".cache" / "adaptation")
+    ap.add_argument("--steps", type=int, default=AdaptSettings.steps)
+    ap.add_argument("--lr", type=float, default=AdaptSettings.lr)
+    ap.add_argument("--params", default=AdaptSettings.params)
+    ap.add_argument("--subsequence", type=int, default=AdaptSettings.subsequence)
+    ap.add_argument("--amp", default="auto")
+    ap.add_argument("--smoothness", type=float, default=SelfSupWeights.smoothness)
+    ap.add_argument("--consistency", type=float, default=0.0)
+    ap.add_argument("--scales", type=int, default=SelfSupWeights.scales)
+    ap.add_argument("--online-params", default=OnlineAdaptSettings.params)
+    ap.add_argument("--online-lr", type=float, default=OnlineAdaptSettings.lr)
+    ap.add_argument("--online-steps", type=int, default=OnlineAdaptSettings.steps)
+    ap.add_argument("--online-every", type=int, default=OnlineAdaptSettings.every)
+    ap.add_argument("--online-redecode", action="store_true")
+    ap.add_argument("--online-replay", type=int, default=OnlineAdaptSettings.replay)
+    ap.add_argument("--online-scales", type=int, default=SelfSupWeights.scales)
+    ap.add_argument("--threads", type=int, default=None)
+    args = ap.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    args.out.mkdir(parents=True, exist_ok=True)
+    results = {}
+    for name in args.scenes:
+        results[name] = measure_scene(name, scene_path(name, args.cache, args.synthetic_frames), args)
+        summary = {"threads": torch.get_num_threads(), "args": {k: str(v) for k, v in vars(args).items()},
+                   "scenes": results}
+        (args.out / "adaptation.json").write_text(json.dumps(summary, indent=1))
+    plot(results, args.out / "adaptation.png")
+    print("| scene | mode | abs_rel | δ<1.25 | ms/kf |")
+    for name, r in results.items():
+        for mode in ("before", "offline", "online"):
+            if mode in r:
+                m = r[mode]
+                print(f"| {name} | {mode} | {m['mean']['abs_rel']:.4f} | {m['mean']['delta1']:.4f} | "
+                      f"{m['ms_per_keyframe']:.0f} |")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,130 @@
+"""``videomvs adapt SCENE --weights W --out ADAPTED.safetensors``: self-supervised fine-tuning on one scene.
+
+The network is fine-tuned on the scene's own keyframes and measurement frames (chosen as the online buffer chooses
+them) with losses that need no depth: photometric reprojection of the measurement frames into each keyframe with the
+predicted depth and the known poses, and edge-aware smoothness (:mod:`videomvs.adapt`, :mod:`videomvs.train.selfsup`,
+``docs/adaptation.md``). The scene's ``depth/`` folder is never opened. Then ``videomvs predict SCENE --weights
+ADAPTED.safetensors``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated, Literal
+
+import tyro
+
+from videomvs.errors import ConfigError
+
+
+@dataclass
+class AdaptConfig:
+    """Adapt weights to SCENE from its images and poses alone (self-supervised; the ground truth is never read).
+
+    Writes ADAPTED.safetensors (atomically), whose provenance records the base weights (path and SHA-256), the scene,
+    the settings and loss weights, the steps, the loss before and after, the wall time and the date. Run it at the
+    network's input size stored in the weights; then `videomvs predict SCENE --weights ADAPTED.safetensors`.
+    """
+
+    scene: tyro.conf.Positional[Annotated[Path, tyro.conf.arg(metavar="SCENE")]]
+    """Scene folder (images/, poses.txt, K.txt; a depth/ folder is ignored)."""
+    out: Path
+    """Output .safetensors file (the adapted weights)."""
+    weights: Path | None = None
+    """Weights to start from (.safetensors). Default: the bundled weights of --network."""
+    network: Literal["fusion", "pair"] | None = None
+    """Network; default: the one stored in --weights, else fusion."""
+    steps: int = 240
+    """Adam steps (one window of --subsequence consecutive keyframes each)."""
+    lr: float = 5e-5
+    """Adam learning rate (after a 10-step linear warm-up)."""
+    params: Literal["all", "decoder-cell", "norm"] = "all"
+    """Which parameters learn: all; decoder-cell (decoder and recurrent cell); norm (BatchNorm statistics
+    re-estimated on the scene, then the BatchNorm scales and shifts)."""
+    subsequence: int = 4
+    """Consecutive keyframes per window (the fusion network carries its state through them)."""
+    measurement_frames: int = 2
+    """Measurement frames per keyframe, as predict --measurement-frames."""
+    smoothness: float = 1e-3
+    """Weight of the edge-aware smoothness of the inverse depth."""
+    consistency: float = 0.0
+    """Weight of the multi-view consistency of consecutive keyframes' predicted depths (0 = off)."""
+    scales: int = 1
+    """Decoder output scales used by the photometric loss (1 = full resolution only, 5 = all)."""
+    amp: Literal["auto", "off", "bf16"] = "auto"
+    """Autocast of the convolutions: bf16 (the fast CPU path of train --amp bf16), off, or auto (bf16 where the CPU
+    has AMX/AVX512-BF16, and on CUDA)."""
+    size: str | None = None
+    """Network input WIDTHxHEIGHT; default: the size stored in the weights (as predict)."""
+    crop: bool = False
+    """Centre-crop images to the network aspect ratio (as predict --crop)."""
+    max_frames: int | None = None
+    """Only use the first N frames of the scene."""
+    seed: int = 0
+    """Seed of the window order."""
+    device: Literal["cpu", "cuda"] = "cpu"
+    """Where the network runs."""
+    threads: int | None = None
+    """CPU threads for torch (default: torch's choice)."""
+    progress: bool = True
+    """Show a progress bar."""
+    overwrite: bool = False
+    """Replace --out if it exists and was not written by videomvs adapt."""
+
+
+def _is_adapted_weights(path: Path) -> bool:
+    from videomvs.errors import WeightsError
+    from videomvs.weights import read_metadata
+
+    try:
+        return "adaptation" in read_metadata(path)["provenance"]
+    except WeightsError:
+        return False
+
+
+def run(cfg: AdaptConfig) -> int:
+    import torch
+
+    from videomvs.adapt import AdaptSettings, adapt_model, adapted_provenance, load_scene_without_depth
+    from videomvs.commands.predict import parse_size
+    from videomvs.outputs import output_file, refuse_overlap
+    from videomvs.train.selfsup import SelfSupWeights
+    from videomvs.weights import default_input_size, describe_weights, load_weights, resolve_weights, save_weights
+
+    # everything that can be checked without reading anything
+    if cfg.out.suffix != ".safetensors":
+        raise ConfigError(f"--out must end in .safetensors, got {cfg.out}")
+    if cfg.steps < 1 or cfg.subsequence < 1 or cfg.measurement_frames < 1:
+        raise ConfigError("--steps, --subsequence and --measurement-frames must be at least 1")
+    if not cfg.lr > 0:
+        raise ConfigError(f"--lr must be positive, got {cfg.lr}")
+    if cfg.max_frames is not None and cfg.max_frames < 2:
+        raise ConfigError(f"--max-frames must be at least 2, got {cfg.max_frames}")
+    try:
+        loss = SelfSupWeights(smoothness=cfg.smoothness, consistency=cfg.consistency, scales=cfg.scales)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+    if cfg.size is not None:
+        parse_size(cfg.size)
+    refuse_overlap(cfg.out, scene=cfg.scene, inputs=[cfg.weights])
+    if cfg.device == "cuda" and not torch.cuda.is_available():
+        raise ConfigError("--device cuda was requested but torch sees no CUDA device")
+
+    with output_file(cfg.out, command="adapt", overwrite=cfg.overwrite, is_ours=_is_adapted_weights) as tmp:
+        scene = load_scene_without_depth(cfg.scene, max_frames=cfg.max_frames)
+        weights_path, _, meta = resolve_weights(cfg.weights, cfg.network)
+        size = parse_size(cfg.size or default_input_size(meta))
+        if cfg.threads:
+            torch.set_num_threads(cfg.threads)
+        model = load_weights(weights_path, device=cfg.device)
+        print(f"weights: {describe_weights(weights_path, meta)}")
+        settings = AdaptSettings(steps=cfg.steps, lr=cfg.lr, params=cfg.params, subsequence=cfg.subsequence,
+                                 measurement_frames=cfg.measurement_frames, loss=loss, amp=cfg.amp, seed=cfg.seed)
+        report = adapt_model(model, scene, settings, network_size=size, crop=cfg.crop, progress=cfg.progress)
+        provenance = adapted_provenance(weights_path, meta, cfg.scene, settings, report, size)
+        save_weights(model, tmp, provenance=provenance)
+    print(f"wrote {cfg.out} ({report.steps} steps in {report.seconds:.0f} s; self-supervised loss "
+          f"{report.loss_before:.4f} -> {report.loss_after:.4f}); predict with: videomvs predict {cfg.scene} "
+          f"--weights {cfg.out} --out DIR")
+    return 0
