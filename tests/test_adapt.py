@@ -131,7 +131,7 @@ def test_parameter_sets(params, synthetic_scene):
 
 
 def test_adapt_command_writes_provenance_and_predict_uses_it(synthetic_scene, tmp_path, no_depth_reads):
-    from videomvs.adapt import sha256_of
+    from videomvs.io_utils import sha256_file
     from videomvs.weights import read_metadata
 
     base, _, _ = _bundled_fusion()
@@ -142,7 +142,7 @@ def test_adapt_command_writes_provenance_and_predict_uses_it(synthetic_scene, tm
                  "--max-frames", "24", "--no-progress"]) == 0
     prov = read_metadata(out)["provenance"]
     info = prov["adaptation"]
-    assert info["base_sha256"] == sha256_of(base) and info["scene"] == str(scene.resolve())
+    assert info["base_sha256"] == sha256_file(base) and info["scene"] == str(scene.resolve())
     assert info["report"]["steps"] == 2 and info["settings"]["loss"]["photometric"] == 1.0
     assert info["report"]["seconds"] > 0 and "loss_before" in info["report"] and info["created_utc"].endswith("Z")
     assert info["ground_truth_used"] is False and prov["input_size"] == list(SIZE)

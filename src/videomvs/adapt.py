@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import hashlib
 import math
 import os
 import statistics
@@ -49,6 +48,7 @@ from torch import nn
 
 from videomvs import geometry
 from videomvs.errors import ConfigError, SceneError
+from videomvs.io_utils import sha256_file
 from videomvs.keyframes import KeyframeEvent, simulate_keyframes
 from videomvs.models.networks import StepHooks
 from videomvs.train.selfsup import (
@@ -467,15 +467,6 @@ def adapt_model(model, scene, settings: AdaptSettings = AdaptSettings(), *, netw
                        amp={None: "off", torch.bfloat16: "bf16"}.get(amp_dtype, str(amp_dtype)))
 
 
-def sha256_of(path: str | os.PathLike) -> str:
-    """Hex SHA-256 of a file."""
-    digest = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
 def adapted_provenance(base_path: Path, base_meta: dict, scene_root: Path, settings: AdaptSettings,
                        report: AdaptReport, network_size: tuple[int, int]) -> dict[str, Any]:
     """Provenance of adapted weights: the base file (path, SHA-256, its provenance), the scene, the settings, the
@@ -489,7 +480,7 @@ def adapted_provenance(base_path: Path, base_meta: dict, scene_root: Path, setti
         "adaptation": {
             "scene": str(Path(scene_root).resolve()),
             "base_weights": str(Path(base_path).resolve()),
-            "base_sha256": sha256_of(base_path),
+            "base_sha256": sha256_file(base_path),
             "settings": settings.to_dict(),
             "report": report.to_dict(),
             "ground_truth_used": False,

@@ -36,6 +36,7 @@ from typing import Any, Iterable, Sequence
 import numpy as np
 
 from videomvs.errors import ConfigError, SceneError, VideomvsError
+from videomvs.io_utils import sha256_file
 from videomvs.keyframes import TRACKING_LOST_LINE
 from videomvs.metrics import METRIC_NAMES, depth_metrics, mean_metrics
 
@@ -257,15 +258,6 @@ def every_k_lines(
 
 # ----------------------------------------------------------------------------------------------------------------
 # cache
-
-
-def file_sha256(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
-    """Hex SHA-256 of a file's bytes."""
-    digest = hashlib.sha256()
-    with open(path, "rb") as fh:
-        while block := fh.read(chunk):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def scene_fingerprint(scene) -> str:
@@ -741,7 +733,7 @@ def run_suite(
     scenes = {ref: load_scene(ref.path, require_depth=True, check_files=False, max_frames=options.max_frames)
               for ref in refs}
     plans = {(s, ref): plan_scene(root, ref, s, options, scene=scenes[ref]) for s in settings for ref in refs}
-    weights_sha = file_sha256(weights_path)
+    weights_sha = sha256_file(weights_path)
 
     # 2. predict (or read back) and score
     result = SuiteResult()

@@ -24,18 +24,24 @@ from videomvs.errors import MissingDependencyError
 INSTALL_HINT = 'pip install "videomvs[onnx]"  (or: pip install onnx onnxruntime)'
 
 
+def _require(module: str, purpose: str) -> Any:
+    """Import and return ``module``, or raise MissingDependencyError saying that ``purpose`` needs it."""
+    import importlib
+
+    try:
+        return importlib.import_module(module)
+    except ImportError as exc:
+        raise MissingDependencyError(f"{purpose} needs the {module} package: {INSTALL_HINT} "
+                                     f"[import failed: {exc}]") from exc
+
+
 def require_onnx() -> Any:
     """Import and return the ``onnx`` module (needed to export and check graphs).
 
     Raises:
         MissingDependencyError: onnx is not installed; the message says how to install it.
     """
-    try:
-        import onnx  # noqa: PLC0415 (lazy on purpose)
-    except ImportError as exc:
-        raise MissingDependencyError(f"exporting ONNX graphs needs the onnx package: {INSTALL_HINT} "
-                                     f"[import failed: {exc}]") from exc
-    return onnx
+    return _require("onnx", "exporting ONNX graphs")
 
 
 def require_onnxruntime() -> Any:
@@ -44,9 +50,4 @@ def require_onnxruntime() -> Any:
     Raises:
         MissingDependencyError: onnxruntime is not installed; the message says how to install it.
     """
-    try:
-        import onnxruntime  # noqa: PLC0415 (lazy on purpose)
-    except ImportError as exc:
-        raise MissingDependencyError(f"the onnxruntime backend needs the onnxruntime package: {INSTALL_HINT} "
-                                     f"[import failed: {exc}]") from exc
-    return onnxruntime
+    return _require("onnxruntime", "the onnxruntime backend")

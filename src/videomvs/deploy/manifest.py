@@ -11,13 +11,13 @@ every graph's file, SHA-256, input and output names, shapes and dtypes, and wher
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
+from videomvs.io_utils import sha256_file
 from videomvs.errors import VideomvsError
 
 FORMAT = "videomvs-onnx/2"
@@ -235,15 +235,6 @@ def _optional_int(value: Any) -> int | None:
     if isinstance(value, bool) or int(value) != value:
         raise ValueError(f"expected an integer or null, got {value!r}")
     return int(value)
-
-
-def sha256_file(path: str | os.PathLike) -> str:
-    """Hex SHA-256 of a file, read in 4 MiB blocks."""
-    digest = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(4 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def write_manifest(folder: str | os.PathLike, manifest: Manifest) -> Path:
