@@ -50,7 +50,6 @@ from videomvs import geometry
 from videomvs.errors import ConfigError, SceneError
 from videomvs.io_utils import sha256_file
 from videomvs.keyframes import KeyframeEvent, simulate_keyframes
-from videomvs.models.networks import StepHooks
 from videomvs.train.selfsup import (
     SelfSupWeights, denormalize_image, depth_consistency, identity_error, selfsup_loss,
 )
@@ -348,13 +347,6 @@ class AdaptReport:
         return d
 
 
-def evenly_spaced(items: Sequence, n: int) -> list:
-    """``n`` items spread evenly over ``items`` (all of them when there are fewer)."""
-    if n >= len(items):
-        return list(items)
-    return [items[int(round(k * (len(items) - 1) / max(n - 1, 1)))] for k in range(n)]
-
-
 def _mean_loss(objective, frames: SceneFrames, windows: Sequence[Sequence[PlannedKeyframe]],
                weights: SelfSupWeights) -> tuple[float, float]:
     """(mean loss, mean photometric term) over ``windows`` without gradients."""
@@ -424,6 +416,7 @@ def adapt_model(model, scene, settings: AdaptSettings = AdaptSettings(), *, netw
     Raises:
         SceneError: the scene has no keyframe with a measurement frame.
     """
+    from videomvs.train.data import evenly_spaced
     from videomvs.train.objectives import make_objective
 
     start = time.perf_counter()
@@ -631,11 +624,11 @@ class OnlineAdapter:
         self._keyframes = 0
         self.memory: deque[_OnlineSample] = deque(maxlen=settings.memory)
         self._rng = np.random.default_rng(0)
-        amp_dtype = amp_dtype_for(settings.amp, predictor.device)
-        device_type = predictor.device.type
-        self._hooks = StepHooks(
-            convs=(lambda: torch.autocast(device_type, dtype=amp_dtype)) if amp_dtype else contextlib.nullcontext,
-            geometry=(lambda: torch.autocast(device_type, enabled=False)) if amp_dtype else contextlib.nullcontext)
+        from videomvs.train.objectives import make_objective
+
+        objective = make_objective(self.model, self.model.network_name,
+                                   amp_dtype=amp_dtype_for(settings.amp, predictor.device))
+        self._hooks = objective.hooks(torch.empty(0, device=predictor.device))  # the training step's precision
 
     def __getattr__(self, name: str) -> Any:  # the predictor's attributes (state, buffer, last_event, …)
         if name in ("predictor", "settings"):
