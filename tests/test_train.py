@@ -397,6 +397,31 @@ def test_fusion_pred_warp_and_bf16_autocast_on_cpu(synth_root: Path) -> None:
     assert model.cell.conv.weight.grad is not None and torch.isfinite(model.cell.conv.weight.grad).all()
 
 
+def test_bf16_training_keeps_the_cost_volume_in_float32(synth_root: Path) -> None:
+    """The matching loss must see the float32 cost volume of the bf16 features, not a bf16-rounded copy: on the
+    rounded copy the feature scale ran away in training (TRAINING.md, "Finding"); only the encoder's input is
+    rounded."""
+    batch = _fixed_batch(synth_root, 2)
+    model = build_network("pair", **TINY_ARCH).train().to(memory_format=torch.channels_last)
+    objective = PairObjective(model, amp_dtype=torch.bfloat16, cost_loss_weight=1.0)
+    images = batch["images"]
+    feats = objective.batched_features(images)
+    assert feats[0][0].dtype == torch.bfloat16
+    seen = []
+    encode = model.encode
+    model.encode = lambda features, cost: seen.append(cost) or encode(features, cost)
+    out = model.step(feats[1], [feats[0][0]], batch["world_T_cam"][:, 1], [batch["world_T_cam"][:, 0]], batch["K"],
+                     images[:, 1], hooks=objective.hooks(images))
+    cost = out.extras["cost_volume"]
+    assert cost.dtype == torch.float32
+    with torch.no_grad():
+        exact = model.cost_volume(feats[1][0].float(), [feats[0][0].float()], batch["world_T_cam"][:, 1],
+                                  [batch["world_T_cam"][:, 0]], batch["K"])
+    torch.testing.assert_close(cost, exact, rtol=1e-5, atol=1e-5)
+    assert not torch.equal(cost, cost.to(torch.bfloat16).float())  # i.e. not rounded to bf16
+    assert seen[0].dtype == torch.bfloat16 and torch.equal(seen[0], cost.to(torch.bfloat16))
+
+
 # ---------------------------------------------------------------------------------------------------------------
 # commands end to end
 

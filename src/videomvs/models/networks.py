@@ -219,9 +219,11 @@ class PairNet(nn.Module):
         """One prediction from already computed features: cost volume → encoder → (cell) → decoder (→ state).
 
         The one implementation of a step, used by :meth:`forward`, the online predictor and the training
-        objectives. Precision: the cost volume and the features keep the features' dtype; the geometry (poses, K,
-        hidden-state warp, recurrent state, previous depth) runs in the dtype of ``K_b33`` — float32 for a bfloat16
-        network.
+        objectives. Precision: the geometry (cost volume, poses, K, hidden-state warp, recurrent state, previous
+        depth) runs in the dtype of ``K_b33`` — float32 for a bfloat16 network. The cost volume stays in that dtype
+        (``extras["cost_volume"]``, what the matching loss sees); only the encoder's copy is rounded to the
+        features' dtype. A matching loss on a bfloat16-rounded cost volume lets the feature scale run away in
+        training (TRAINING.md, "Finding").
 
         Args:
             features: the reference image's FPN features (1/2 … 1/16).
@@ -239,7 +241,9 @@ class PairNet(nn.Module):
         """
         hooks = hooks or StepHooks()
         with hooks.geometry():
-            cost = self.cost_volume(features[0], src_halves, world_T_ref, world_T_srcs, K_b33)
+            geo = K_b33.dtype
+            cost = self.cost_volume(features[0].to(geo), [s.to(geo) for s in src_halves], world_T_ref, world_T_srcs,
+                                    K_b33)
         hooks.done("cost_volume")
         extras: dict[str, torch.Tensor] = {"cost_volume": cost}
         if flip:
