@@ -101,7 +101,8 @@ def measure_scene(name: str, path: Path, args) -> dict:
     if "online" in modes:
         settings = OnlineAdaptSettings(params=args.online_params, lr=args.online_lr, steps=args.online_steps,
                                        every=args.online_every, replay=args.online_replay, amp=args.amp,
-                                       redecode=args.online_redecode,
+                                       redecode=args.online_redecode, anchor=args.online_anchor,
+                                       decay=args.online_decay,
                                        loss=SelfSupWeights(smoothness=args.smoothness, scales=args.online_scales))
         result["online"] = run_predictions(load_weights(weights), scored, size, settings, max_frames=args.max_frames)
         result["online"]["settings"] = settings.to_dict()
@@ -165,7 +166,9 @@ def main() -> int:
     ap.add_argument("--online-lr", type=float, default=OnlineAdaptSettings.lr)
     ap.add_argument("--online-steps", type=int, default=OnlineAdaptSettings.steps)
     ap.add_argument("--online-every", type=int, default=OnlineAdaptSettings.every)
-    ap.add_argument("--online-redecode", action="store_true")
+    ap.add_argument("--online-redecode", action=argparse.BooleanOptionalAction, default=OnlineAdaptSettings.redecode)
+    ap.add_argument("--online-anchor", type=float, default=OnlineAdaptSettings.anchor)
+    ap.add_argument("--online-decay", type=float, default=OnlineAdaptSettings.decay)
     ap.add_argument("--online-replay", type=int, default=OnlineAdaptSettings.replay)
     ap.add_argument("--online-scales", type=int, default=SelfSupWeights.scales)
     ap.add_argument("--threads", type=int, default=None)

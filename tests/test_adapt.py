@@ -16,6 +16,7 @@ import pytest
 import torch
 
 from videomvs.cli import main
+from videomvs.errors import ConfigError
 
 SIZE = (160, 128)
 
@@ -185,7 +186,7 @@ def _adapter(scene_dir: Path, **settings):
 def test_online_adapter_updates_and_never_reads_depth(synthetic_scene, no_depth_reads):
     from videomvs.online import predict_scene
 
-    scene, adapter = _adapter(synthetic_scene, memory=8)
+    scene, adapter = _adapter(synthetic_scene, memory=8, replay=1)
     reference = [p.detach().clone() for p in adapter.model.decoder.parameters()]
     predictions = list(predict_scene(adapter, scene, progress=False))
     assert len(predictions) > 5 and adapter.stats.updates == len(predictions) and adapter.stats.restores == 0
@@ -215,6 +216,39 @@ def test_online_every_n_keyframes(synthetic_scene):
     scene, adapter = _adapter(synthetic_scene, every=3, lr=1e-9)
     n = len(list(predict_scene(adapter, scene, progress=False)))
     assert adapter.stats.updates == (n + 2) // 3  # keyframes 1, 4, 7, …
+
+
+@pytest.mark.parametrize("anchor", [1.0, 0.25])
+def test_online_anchor_pulls_each_update_towards_the_base_weights(synthetic_scene, anchor):
+    """anchor 1: every keyframe's update starts from the base weights; 0.25: a quarter of the deviation goes."""
+    scene, adapter = _adapter(synthetic_scene, anchor=anchor, decay=0.0)
+    base = [p.detach().clone() for p in adapter.params]
+    starts, before = [], []
+    real = adapter._adapt_once
+
+    def watched(sample):
+        starts.append([p.detach().clone() for p in adapter.params])
+        return real(sample)
+
+    adapter._adapt_once = watched
+    for i in range(len(scene)):
+        before.append([p.detach().clone() for p in adapter.params])
+        if adapter.step(scene.image(i), scene.world_T_cam[i], index=i) is None:
+            before.pop()  # not a keyframe: no update
+        if adapter.stats.updates == 4:
+            break
+    assert len(starts) == len(before) == 4
+    for start, prev in zip(starts, before):  # the weights each update started from
+        for s, p, b in zip(start, prev, base):
+            torch.testing.assert_close(s, b + (1 - anchor) * (p - b), rtol=1e-5, atol=1e-7)
+    assert any(not torch.equal(p, b) for p, b in zip(adapter.params, base))  # the updates do change the weights
+    if anchor == 1.0:
+        assert all(all(torch.equal(s, b) for s, b in zip(start, base)) for start in starts)
+
+
+def test_online_anchor_out_of_range_is_refused(synthetic_scene):
+    with pytest.raises(ConfigError, match="anchor"):
+        _adapter(synthetic_scene, anchor=1.5)
 
 
 def test_online_guard_restores_weights_after_a_nan_loss(synthetic_scene):
@@ -263,6 +297,10 @@ def test_predict_adapt_online_cli(synthetic_scene, tmp_path, capsys):
     assert "float32 or float64" in capsys.readouterr().err
     assert main(["predict", str(synthetic_scene), "--out", str(tmp_path / "p3"), "--adapt", "online", "--adapt-lr",
                  "0"]) == 2
+    assert main(["predict", str(synthetic_scene), "--out", str(tmp_path / "p4"), "--adapt", "online",
+                 "--adapt-anchor", "1.5"]) == 2
+    assert "--adapt-anchor" in capsys.readouterr().err
+    assert config["online_adaptation"]["settings"]["anchor"] == 0.2
 
 
 def test_pair_network_adapts_offline_and_online(synthetic_scene):

@@ -502,16 +502,21 @@ class OnlineAdaptSettings:
     """After the update, decode the keyframe again with the updated cell and decoder (``decoder-cell`` only, from
     its captured encoder outputs): its own update then improves its output, which is returned after the update
     (on the HoloLens prefix abs-rel 0.1889 against 0.2063 without, for ≈ 25 ms more per keyframe)."""
-    replay: int = 1
+    replay: int = 0
     """Earlier keyframes (drawn from the last ``memory``) added to each update's loss: the update then does not
-    follow the current view alone."""
+    follow the current view alone. Off by default: with ``anchor`` it gained about as much on the tuning scenes
+    and each replayed keyframe costs one more forward and backward pass."""
     memory: int = 30
     """Recent keyframe samples kept for ``replay`` (images, cached features, poses, start state)."""
     warmup: int = 1
     """Updates of linear learning-rate warm-up (1 = none; 10 measured no better on the HoloLens prefix)."""
-    decay: float = 20.0
-    """The learning rate after u updates is ``lr / (1 + u / decay)``: large early (the domain
-    gap), small later (no drift over long sequences). 0 = constant."""
+    decay: float = 0.0
+    """The learning rate after u updates is ``lr / (1 + u / decay)``; 0 = constant (the default: ``anchor``
+    is what keeps long sequences from drifting)."""
+    anchor: float = 0.2
+    """Pull towards the base weights: before each keyframe's update the weights become ``base + (1 − anchor) ×
+    (weights − base)``. 0 = free running (the updates accumulate); 1 = every keyframe starts again from the base
+    weights, so that each update (and the re-decode) serves its own keyframe only and nothing can drift."""
     loss: SelfSupWeights = field(default_factory=SelfSupWeights)
     """Loss weights."""
     spike_factor: float = 3.0
@@ -612,6 +617,8 @@ class OnlineAdapter:
                               "the network that cannot be trained)")
         if settings.steps < 0 or settings.every < 1 or settings.lr <= 0 or settings.spike_factor <= 1:
             raise ConfigError("online adaptation needs steps >= 0, every >= 1, lr > 0 and spike_factor > 1")
+        if not 0.0 <= settings.anchor <= 1.0:
+            raise ConfigError(f"online adaptation needs 0 <= anchor <= 1, got {settings.anchor}")
         self.predictor = predictor
         self.settings = settings
         self.model = predictor.model
@@ -621,6 +628,7 @@ class OnlineAdapter:
         self.recent: deque[float] = deque(maxlen=settings.spike_window)
         self.stats = OnlineAdaptStats()
         self._good = [p.detach().clone() for p in self.params]
+        self._base = [p.detach().clone() for p in self.params] if settings.anchor > 0 else []
         self._keyframes = 0
         self.memory: deque[_OnlineSample] = deque(maxlen=settings.memory)
         self._rng = np.random.default_rng(0)
@@ -649,6 +657,7 @@ class OnlineAdapter:
         self._keyframes += 1
         if self.settings.steps > 0 and (self._keyframes - 1) % self.settings.every == 0:
             start = time.perf_counter()
+            self._pull_to_base()
             updated = False
             for _ in range(self.settings.steps):
                 if not self._adapt_once(sample):
@@ -657,7 +666,8 @@ class OnlineAdapter:
             if updated and self.settings.redecode and sample.encoded is not None:
                 prediction = self._redecode(prediction, sample)
             self.stats.seconds += time.perf_counter() - start
-        self.memory.append(sample)
+        if self.settings.replay:
+            self.memory.append(sample)
         return prediction
 
     @torch.no_grad()
@@ -786,6 +796,15 @@ class OnlineAdapter:
         self.stats.updates += 1
         return True
 
+    @torch.no_grad()
+    def _pull_to_base(self) -> None:
+        """``weights ← base + (1 − anchor)·(weights − base)`` (nothing when ``anchor`` is 0)."""
+        a = self.settings.anchor
+        if a == 0.0:
+            return
+        for p, base in zip(self.params, self._base):
+            p.copy_(base) if a == 1.0 else p.lerp_(base, a)
+
     def restore_last_good(self) -> None:
         """Put back the weights of the last keyframe whose loss passed the guard and reset Adam's moments."""
         with torch.no_grad():
@@ -813,10 +832,13 @@ def check_predict_adapt(cfg) -> None:
         raise ConfigError("--adapt online trains the PyTorch network: it needs --backend torch")
     if not cfg.adapt_lr > 0 or cfg.adapt_every < 1 or cfg.adapt_steps < 1:
         raise ConfigError("--adapt-lr must be positive, --adapt-every and --adapt-steps at least 1")
+    if not 0.0 <= cfg.adapt_anchor <= 1.0:
+        raise ConfigError(f"--adapt-anchor must be between 0 and 1, got {cfg.adapt_anchor}")
 
 
 def online_adapter_for(predictor, cfg) -> OnlineAdapter:
     """The :class:`OnlineAdapter` of ``predict --adapt online --adapt-params --adapt-lr --adapt-every
     --adapt-steps``."""
     return OnlineAdapter(predictor, OnlineAdaptSettings(params=cfg.adapt_params, lr=cfg.adapt_lr,
-                                                        every=cfg.adapt_every, steps=cfg.adapt_steps))
+                                                        every=cfg.adapt_every, steps=cfg.adapt_steps,
+                                                        anchor=cfg.adapt_anchor))
