@@ -136,11 +136,16 @@ def test_predict_bfloat16_end_to_end(tmp_path):
 
 
 def test_fused_convolutions_equal_the_plain_modules():
+    from videomvs.models.efficientnet import SameConv2d, SameDepthwiseConv2d
     from videomvs.models.inference import FusedConv2d, fuse_convolutions
 
     torch.manual_seed(0)
     for shape, conv in (((1, 64, 4, 5), torch.nn.Conv2d(64, 128, 3, padding=1)),
-                        ((2, 32, 33, 40), torch.nn.Conv2d(32, 32, 5, padding=2, stride=2, groups=32, bias=False))):
+                        ((2, 32, 33, 40), torch.nn.Conv2d(32, 32, 5, padding=2, stride=2, groups=32, bias=False)),
+                        # EfficientNet-Lite0's TensorFlow-"same" convolutions pad in their forward (odd and even sizes)
+                        ((1, 16, 32, 40), SameConv2d(16, 24, 3, stride=2)),
+                        ((1, 24, 33, 41), SameDepthwiseConv2d(24, 5, stride=2)),
+                        ((1, 24, 16, 20), SameDepthwiseConv2d(24, 3, stride=1))):
         block = torch.nn.Sequential(conv, torch.nn.Identity(), torch.nn.ReLU(inplace=True))
         block = block.to(torch.bfloat16).to(memory_format=torch.channels_last).eval()
         x = torch.randn(shape).to(torch.bfloat16).contiguous(memory_format=torch.channels_last)
@@ -151,6 +156,7 @@ def test_fused_convolutions_equal_the_plain_modules():
             assert isinstance(fused[0], FusedConv2d) and fused[0].relu and isinstance(fused[2], torch.nn.Identity)
             got = fused(x)
             again = fused(x)  # the packed weight is reused
+        assert got.shape == expected.shape
         assert got.is_contiguous(memory_format=torch.channels_last) and got.dtype == torch.bfloat16
         assert float((got.float() - expected.float()).abs().max()) <= 0.02 * float(expected.abs().max())
         assert torch.equal(got, again)
