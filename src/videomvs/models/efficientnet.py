@@ -81,7 +81,9 @@ def _same_pad(size: int, kernel_size: int, stride: int) -> tuple[int, int]:
 class _SamePadding:
     """Mixin for a ``Conv2d`` (built with ``padding=0`` when strided) that pads TensorFlow-"same" in ``forward``."""
 
-    def _pad(self, x: torch.Tensor) -> torch.Tensor:
+    def pad_input(self, x: torch.Tensor) -> torch.Tensor:
+        """``x`` padded as TensorFlow's "same" needs for this stride (also called by the fused bf16 convolution,
+        :class:`videomvs.models.inference.FusedConv2d`, which bypasses ``forward``)."""
         if self.stride[0] == 1 and self.stride[1] == 1:  # type: ignore[attr-defined]
             return x  # symmetric k//2 padding inside the convolution
         top, bottom = _same_pad(x.shape[-2], self.kernel_size[0], self.stride[0])  # type: ignore[attr-defined]
@@ -101,7 +103,7 @@ class SameConv2d(_SamePadding, nn.Conv2d):
                          groups=groups, bias=False)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return super().forward(self._pad(x))
+        return super().forward(self.pad_input(x))
 
 
 class SameDepthwiseConv2d(_SamePadding, DepthwiseConv2d):
@@ -112,7 +114,7 @@ class SameDepthwiseConv2d(_SamePadding, DepthwiseConv2d):
                          groups=channels, bias=False)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return super().forward(self._pad(x))
+        return super().forward(self.pad_input(x))
 
 
 def _bn(channels: int) -> nn.BatchNorm2d:

@@ -91,8 +91,8 @@ class FusedConv2d(nn.Module):
     (measured: conv + ReLU 25 ms, fused 8–11 ms, under load). The weight is packed once per input shape
     (``torch.ops.mkldnn._reorder_convolution_weight``), the convolution and ReLU run in
     ``torch.ops.mkldnn._convolution_pointwise`` (the kernels torch's inductor uses on the CPU). Same values as
-    ``relu(conv(x))``, including the input padding that a convolution's own ``_pad`` adds (EfficientNet-Lite0's
-    "same" padding). Falls back to the plain module off the CPU.
+    ``relu(conv(x))``, including the input padding that a convolution's own ``pad_input`` adds
+    (EfficientNet-Lite0's "same" padding). Falls back to the plain module off the CPU.
     """
 
     def __init__(self, conv: nn.Conv2d, relu: bool) -> None:
@@ -113,7 +113,7 @@ class FusedConv2d(nn.Module):
         if x.device.type != "cpu" or isinstance(p.padding, str):
             y = p(x)
             return torch.relu(y) if self.relu else y
-        pad = getattr(p, "_pad", None)  # EfficientNet's TensorFlow-"same" convolutions pad in their forward
+        pad = getattr(p, "pad_input", None)  # EfficientNet's TensorFlow-"same" convolutions pad in their forward
         if pad is not None:
             x = pad(x)
         key = tuple(x.shape)
