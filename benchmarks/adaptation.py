@@ -2,6 +2,7 @@
 """Self-supervised scene adaptation, measured: abs-rel and δ<1.25 before and after, offline and online.
 
     .venv/bin/python benchmarks/adaptation.py --out runs/adaptation [--scenes hololens-000 synthetic-900000 ...]
+    .venv/bin/python benchmarks/adaptation.py --out runs/all --merge runs/offline runs/online   # split runs, joined
 
 For every scene: the weights as they are (``before``), after ``videomvs adapt``'s engine (``offline``, then
 predicted with the adapted weights), and streamed with online adaptation (``online``,
@@ -102,7 +103,8 @@ def measure_scene(name: str, path: Path, args) -> dict:
         settings = OnlineAdaptSettings(params=args.online_params, lr=args.online_lr, steps=args.online_steps,
                                        every=args.online_every, replay=args.online_replay, amp=args.amp,
                                        redecode=args.online_redecode, anchor=args.online_anchor,
-                                       decay=args.online_decay,
+                                       decay=args.online_decay, warmup=args.online_warmup,
+                                       base_check=args.online_base_check, accept_check=args.online_accept_check,
                                        loss=SelfSupWeights(smoothness=args.smoothness, scales=args.online_scales))
         result["online"] = run_predictions(load_weights(weights), scored, size, settings, max_frames=args.max_frames)
         result["online"]["settings"] = settings.to_dict()
@@ -170,14 +172,31 @@ def main() -> int:
     ap.add_argument("--online-anchor", type=float, default=OnlineAdaptSettings.anchor)
     ap.add_argument("--online-decay", type=float, default=OnlineAdaptSettings.decay)
     ap.add_argument("--online-replay", type=int, default=OnlineAdaptSettings.replay)
+    ap.add_argument("--online-warmup", type=int, default=OnlineAdaptSettings.warmup)
+    ap.add_argument("--online-base-check", action=argparse.BooleanOptionalAction,
+                    default=OnlineAdaptSettings.base_check)
+    ap.add_argument("--online-accept-check", action=argparse.BooleanOptionalAction,
+                    default=OnlineAdaptSettings.accept_check)
     ap.add_argument("--online-scales", type=int, default=SelfSupWeights.scales)
     ap.add_argument("--threads", type=int, default=None)
+    ap.add_argument("--merge", type=Path, nargs="*", default=None,
+                    help="instead of measuring: merge the adaptation.json of these folders (runs split over cores, "
+                         "one mode or scene each) into OUT/adaptation.json and OUT/adaptation.png")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
     args.out.mkdir(parents=True, exist_ok=True)
-    results = {}
-    for name in args.scenes:
+    results: dict = {}
+    if args.merge is not None:
+        runs = [json.loads((d / "adaptation.json").read_text()) for d in args.merge]
+        for run in runs:
+            for name, modes in run["scenes"].items():
+                results.setdefault(name, {}).update(modes)
+        order = {name: k for k, name in enumerate(args.scenes)}
+        results = dict(sorted(results.items(), key=lambda item: order.get(item[0], len(order))))
+        summary = {"merged_from": [str(d) for d in args.merge], "runs": [r["args"] for r in runs], "scenes": results}
+        (args.out / "adaptation.json").write_text(json.dumps(summary, indent=1))
+    for name in args.scenes if args.merge is None else []:
         results[name] = measure_scene(name, scene_path(name, args.cache, args.synthetic_frames), args)
         summary = {"threads": torch.get_num_threads(), "args": {k: str(v) for k, v in vars(args).items()},
                    "scenes": results}

@@ -189,7 +189,8 @@ def test_online_adapter_updates_and_never_reads_depth(synthetic_scene, no_depth_
     scene, adapter = _adapter(synthetic_scene, memory=8, replay=1)
     reference = [p.detach().clone() for p in adapter.model.decoder.parameters()]
     predictions = list(predict_scene(adapter, scene, progress=False))
-    assert len(predictions) > 5 and adapter.stats.updates == len(predictions) and adapter.stats.restores == 0
+    assert len(predictions) > 5 and adapter.stats.restores == 0
+    assert adapter.stats.updates + adapter.stats.resets == len(predictions) and adapter.stats.updates > 0
     assert all(np.isfinite(p.depth).all() for p in predictions)
     assert any(not torch.equal(a, b) for a, b in zip(adapter.model.decoder.parameters(), reference))
     assert len(adapter.memory) == 8  # bounded memory of replayed keyframes
@@ -215,7 +216,8 @@ def test_online_every_n_keyframes(synthetic_scene):
 
     scene, adapter = _adapter(synthetic_scene, every=3, lr=1e-9)
     n = len(list(predict_scene(adapter, scene, progress=False)))
-    assert adapter.stats.updates == (n + 2) // 3  # keyframes 1, 4, 7, …
+    # keyframes 1, 4, 7, …: each is stepped on, or (base_check) sent back to the base weights
+    assert adapter.stats.updates + adapter.stats.resets == (n + 2) // 3 and adapter.stats.updates > 0
 
 
 @pytest.mark.parametrize("anchor", [1.0, 0.25])
@@ -277,13 +279,56 @@ def test_online_guard_skips_a_loss_spike(synthetic_scene, monkeypatch):
         adapter.step(scene.image(i), scene.world_T_cam[i], index=i)
         i += 1
     last_good = [p.clone() for p in adapter._good]  # the weights that gave the last healthy loss
-    monkeypatch.setattr(adapter, "_sample_loss", lambda x: 10 * adapter.settings.spike_factor * real(x))
+    monkeypatch.setattr(adapter, "_sample_loss", lambda x, model=None: 10 * adapter.settings.spike_factor * real(x, model))
     updates = adapter.stats.updates
     while adapter.stats.restores == 0:
         adapter.step(scene.image(i), scene.world_T_cam[i], index=i)
         i += 1
     assert adapter.stats.updates == updates  # no step on the spike
     assert all(torch.equal(p, g) for p, g in zip(adapter.params, last_good))
+
+
+def _stream_until(adapter, scene, condition) -> int:
+    """Step through the scene until ``condition()`` holds; returns the index of the next frame."""
+    for i in range(len(scene)):
+        adapter.step(scene.image(i), scene.world_T_cam[i], index=i)
+        if condition():
+            return i + 1
+    raise AssertionError("the condition never held")
+
+
+def test_online_base_check_returns_to_the_base_weights_when_they_score_better(synthetic_scene):
+    """Broken adapted weights lose against the base ones on the next keyframe: the weights go back to the base."""
+    scene, adapter = _adapter(synthetic_scene, base_check=True, base_margin=0.0, anchor=0.2)
+    base = [p.detach().clone() for p in adapter._base]
+    i = _stream_until(adapter, scene, lambda: adapter.stats.updates >= 3)
+    resets = adapter.stats.resets  # every keyframe is scored with both weights
+    assert len(adapter.stats.base_losses) == adapter.stats.updates + resets
+    with torch.no_grad():  # sabotage: far from the base weights, the self-supervised loss gets worse
+        for p in adapter.params:
+            p.add_(0.05 * torch.randn_like(p))
+    updates = adapter.stats.updates
+    for j in range(i, len(scene)):
+        if adapter.step(scene.image(j), scene.world_T_cam[j], index=j) is not None:
+            break
+    assert adapter.stats.resets == resets + 1 and adapter.stats.updates == updates  # no step on that keyframe
+    assert all(torch.equal(p, b) for p, b in zip(adapter.params, base))
+    assert all(not p.requires_grad for p in adapter._base_model.parameters())  # the reference copy never learns
+
+
+def test_online_accept_check_undoes_a_step_that_raises_the_keyframe_loss(synthetic_scene):
+    """Huge steps make the keyframe's re-decoded loss worse: each is undone and the first prediction returned."""
+    from videomvs.online import OnlineDepthPredictor, predict_scene
+
+    scene, adapter = _adapter(synthetic_scene, lr=1.0, accept_check=True, anchor=1.0)
+    base = [p.detach().clone() for p in adapter.params]
+    adapted = [p.depth for p in predict_scene(adapter, scene, progress=False)]
+    assert adapter.stats.updates == len(adapted) > 5 and adapter.stats.rejected == adapter.stats.updates
+    assert all(torch.equal(p, b) for p, b in zip(adapter.params, base))  # every step was undone
+    _, _, model = _bundled_fusion()
+    plain = OnlineDepthPredictor(model, scene.K, scene.image_size, network_size=SIZE)
+    for a, b in zip(adapted, (p.depth for p in predict_scene(plain, scene, progress=False))):
+        np.testing.assert_allclose(a, b, rtol=1e-5)  # the predictor's own depths, as if nothing had adapted
 
 
 def test_predict_adapt_online_cli(synthetic_scene, tmp_path, capsys):
@@ -300,7 +345,16 @@ def test_predict_adapt_online_cli(synthetic_scene, tmp_path, capsys):
     assert main(["predict", str(synthetic_scene), "--out", str(tmp_path / "p4"), "--adapt", "online",
                  "--adapt-anchor", "1.5"]) == 2
     assert "--adapt-anchor" in capsys.readouterr().err
-    assert config["online_adaptation"]["settings"]["anchor"] == 0.2
+    assert main(["predict", str(synthetic_scene), "--out", str(tmp_path / "p5"), "--adapt", "online",
+                 "--adapt-warmup", "0"]) == 2
+    assert "--adapt-warmup" in capsys.readouterr().err
+    settings = config["online_adaptation"]["settings"]
+    assert settings["anchor"] == 0.2 and settings["base_check"] and settings["warmup"] == 20
+    assert "resets" in config["online_adaptation"]
+    out = tmp_path / "p6"  # the base check can be switched off
+    assert main(["predict", str(synthetic_scene), "--out", str(out), "--adapt", "online", "--no-adapt-base-check",
+                 "--max-frames", "12", "--no-progress"]) == 0
+    assert not json.loads((out / "config.json").read_text())["online_adaptation"]["settings"]["base_check"]
 
 
 def test_pair_network_adapts_offline_and_online(synthetic_scene):
@@ -316,4 +370,5 @@ def test_pair_network_adapts_offline_and_online(synthetic_scene):
     predictor = OnlineDepthPredictor(model, scene.K, scene.image_size, network_size=SIZE)
     adapter = OnlineAdapter(predictor, OnlineAdaptSettings(params="all", amp="off"))
     predictions = list(predict_scene(adapter, scene, progress=False))
-    assert predictions and adapter.stats.updates == len(predictions)
+    assert predictions and adapter.stats.updates + adapter.stats.resets == len(predictions)
+    assert adapter.stats.updates > 0

@@ -10,13 +10,15 @@ Two modes share one engine (the network's training forward :meth:`videomvs.model
   the pair network predicts each keyframe alone) and minimises the photometric reprojection of every keyframe's
   measurement frames into it, plus edge-aware smoothness (and optionally multi-view consistency);
 * **online** (:class:`OnlineAdapter`, ``videomvs predict --adapt online``): a wrapper around
-  :meth:`videomvs.online.OnlineDepthPredictor.step`. Each keyframe is predicted first with the current weights,
-  then an Adam step is taken on the self-supervised loss of that keyframe (its measurement frames from the
-  predictor's buffer, the warm recurrent state its prediction started from) and of one earlier keyframe replayed
-  from a small memory; with ``decoder-cell`` the keyframe is then decoded again with the updated weights, so its
-  returned depth already benefits from its own update, and so do the next keyframes. A loss-spike guard restores
-  the last weights that gave a healthy loss when a keyframe's loss is non-finite or jumps above ``spike_factor`` ×
-  the median of the recent ones.
+  :meth:`videomvs.online.OnlineDepthPredictor.step`. Each keyframe is predicted first with the current weights;
+  the weights are pulled part of the way back to the base weights (``anchor``); the keyframe is scored with the
+  base weights too, and when they do better the adapted weights are dropped (``base_check``); otherwise one Adam
+  step (learning rate warmed up over the first updates) is taken on the self-supervised loss of that keyframe (its
+  measurement frames from the predictor's buffer, the warm recurrent state its prediction started from). With
+  ``decoder-cell`` the keyframe is then decoded again with the updated weights, so its returned depth already
+  benefits from its own update, and so do the next keyframes. A loss-spike guard restores the last weights that
+  gave a healthy loss when a keyframe's loss is non-finite or jumps above ``spike_factor`` × the median of the
+  recent ones.
 
 Which parameters learn: ``all``; ``decoder-cell`` (the decoder and the recurrent cell, as the fusion training's
 first stage — features, FPN and encoder stay, so their cached outputs stay valid); ``norm`` (BatchNorm statistics
@@ -31,6 +33,7 @@ Ground truth is never read: :func:`load_scene_without_depth` never opens ``depth
 from __future__ import annotations
 
 import contextlib
+import copy
 import dataclasses
 import math
 import os
@@ -296,8 +299,9 @@ def window_loss(
 class AdaptSettings:
     """What offline adaptation does (recorded in the adapted weights' provenance)."""
 
-    steps: int = 240
-    """Adam steps (one window each)."""
+    steps: int = 480
+    """Adam steps (one window each); on tuning scenes twice the steps per keyframe of the earlier 240 gained more
+    (docs/adaptation.md)."""
     lr: float = 5e-5
     """Adam learning rate (constant after a short linear warm-up)."""
     warmup_steps: int = 10
@@ -492,8 +496,9 @@ class OnlineAdaptSettings:
 
     params: ParamSet = "decoder-cell"
     """Which parameters learn (:func:`select_parameters`)."""
-    lr: float = 3e-4
-    """Adam learning rate (peak, see ``warmup`` and ``decay``)."""
+    lr: float = 1e-4
+    """Adam learning rate (peak, see ``warmup`` and ``decay``; 3e-4, chosen for the v1 weights, broke 4 of 14
+    tuning scenes with the v3 weights)."""
     steps: int = 1
     """Adam steps per adapted keyframe (after predicting it)."""
     every: int = 1
@@ -508,8 +513,9 @@ class OnlineAdaptSettings:
     and each replayed keyframe costs one more forward and backward pass."""
     memory: int = 30
     """Recent keyframe samples kept for ``replay`` (images, cached features, poses, start state)."""
-    warmup: int = 1
-    """Updates of linear learning-rate warm-up (1 = none; 10 measured no better on the HoloLens prefix)."""
+    warmup: int = 20
+    """Updates of linear learning-rate warm-up (1 = none). Adam's first steps move every weight by about the
+    learning rate, and without a warm-up they spoiled the first keyframes of some tuning scenes."""
     decay: float = 0.0
     """The learning rate after u updates is ``lr / (1 + u / decay)``; 0 = constant (the default: ``anchor``
     is what keeps long sequences from drifting)."""
@@ -517,6 +523,17 @@ class OnlineAdaptSettings:
     """Pull towards the base weights: before each keyframe's update the weights become ``base + (1 − anchor) ×
     (weights − base)``. 0 = free running (the updates accumulate); 1 = every keyframe starts again from the base
     weights, so that each update (and the re-decode) serves its own keyframe only and nothing can drift."""
+    base_check: bool = True
+    """Before each update, score the keyframe (not yet trained on) with the base weights as well: when they give
+    a lower self-supervised loss than the adapted ones, the adaptation is hurting this scene, so the weights go
+    back to the base ones (Adam's moments reset) and the keyframe is not stepped on. Costs one more cell, decoder
+    and loss forward per keyframe, without gradients."""
+    accept_check: bool = False
+    """After the update, score the re-decoded keyframe (``redecode``) with the same loss: when the step raised its
+    loss, the step is undone (the weights before it are put back) and the keyframe's first prediction is returned.
+    Costs one loss evaluation without gradients per keyframe."""
+    base_margin: float = 0.0
+    """The base weights must be better by this fraction of the loss to trigger ``base_check``'s reset."""
     loss: SelfSupWeights = field(default_factory=SelfSupWeights)
     """Loss weights."""
     spike_factor: float = 3.0
@@ -549,11 +566,18 @@ class OnlineAdaptStats:
 
     updates: int = 0
     restores: int = 0
+    resets: int = 0
+    """Returns to the base weights by ``base_check``."""
+    rejected: int = 0
+    """Steps undone by ``accept_check``."""
     seconds: float = 0.0
     losses: list[float] = field(default_factory=list)
+    base_losses: list[float] = field(default_factory=list)
+    """The base weights' loss of each checked keyframe (``base_check``)."""
 
     def to_dict(self) -> dict:
-        return {"updates": self.updates, "restores": self.restores, "seconds": round(self.seconds, 3),
+        return {"updates": self.updates, "restores": self.restores, "resets": self.resets, "rejected": self.rejected,
+                "seconds": round(self.seconds, 3),
                 "mean_loss_first_quarter": _quarter_mean(self.losses, 0),
                 "mean_loss_last_quarter": _quarter_mean(self.losses, 3)}
 
@@ -628,7 +652,10 @@ class OnlineAdapter:
         self.recent: deque[float] = deque(maxlen=settings.spike_window)
         self.stats = OnlineAdaptStats()
         self._good = [p.detach().clone() for p in self.params]
-        self._base = [p.detach().clone() for p in self.params] if settings.anchor > 0 else []
+        self._base = [p.detach().clone() for p in self.params] if settings.anchor > 0 or settings.base_check else []
+        self._base_model = None
+        if settings.base_check:  # a frozen copy of the starting weights, to score each keyframe with
+            self._base_model = copy.deepcopy(self.model).requires_grad_(False)
         self._keyframes = 0
         self.memory: deque[_OnlineSample] = deque(maxlen=settings.memory)
         self._rng = np.random.default_rng(0)
@@ -658,29 +685,38 @@ class OnlineAdapter:
         if self.settings.steps > 0 and (self._keyframes - 1) % self.settings.every == 0:
             start = time.perf_counter()
             self._pull_to_base()
-            updated = False
+            updated, resets = False, self.stats.resets
             for _ in range(self.settings.steps):
                 if not self._adapt_once(sample):
                     break
                 updated = True
+            updated = updated or self.stats.resets > resets  # a reset to the base weights changes the output too
             if updated and self.settings.redecode and sample.encoded is not None:
-                prediction = self._redecode(prediction, sample)
+                prediction = self._redecode(prediction, sample, stepped=self.stats.resets == resets)
             self.stats.seconds += time.perf_counter() - start
         if self.settings.replay:
             self.memory.append(sample)
         return prediction
 
     @torch.no_grad()
-    def _redecode(self, prediction, sample: _OnlineSample):
+    def _redecode(self, prediction, sample: _OnlineSample, *, stepped: bool = True):
         """The keyframe's depth (and the fusion state it passes on) again, from its encoder outputs, with the
-        updated cell and decoder."""
+        updated cell and decoder. With ``accept_check``, a step (``stepped``) that raised the keyframe's loss is
+        undone and ``prediction`` is returned as it was."""
         model, image, K, pose = self.model, sample.image_b3hw, sample.K_b33, sample.world_T_cam
         skips, bottom = sample.encoded
         hidden = cell = None
         if self.predictor.is_fusion:
             hidden, cell, _ = model.fuse(bottom, sample.state, pose, K, tuple(image.shape[-2:]))
             bottom = hidden
-        depth = model.decode(image, skips, bottom.to(skips[0].dtype)).depth_full
+        decoded = model.decode(image, skips, bottom.to(skips[0].dtype))
+        if self.settings.accept_check and stepped and self.stats.losses:
+            if not float(self._keyframe_loss(sample, decoded.inverse_depths)) <= self.stats.losses[-1]:  # the step made this keyframe worse: undo it
+                for p, good in zip(self.params, self._good):
+                    p.copy_(good)
+                self.stats.rejected += 1
+                return prediction
+        depth = decoded.depth_full
         if self.predictor.is_fusion:
             from videomvs.models import FusionState
 
@@ -746,9 +782,11 @@ class OnlineAdapter:
                 sample.encoded = model.encode(features, cost.to(features[0].dtype))
         return sample
 
-    def _sample_loss(self, sample: _OnlineSample) -> torch.Tensor:
-        """Self-supervised loss of one keyframe sample with the current weights (differentiable)."""
-        model, image, K, pose = self.model, sample.image_b3hw, sample.K_b33, sample.world_T_cam
+    def _sample_loss(self, sample: _OnlineSample, model: nn.Module | None = None) -> torch.Tensor:
+        """Self-supervised loss of one keyframe sample with the current weights (differentiable), or with
+        ``model``'s."""
+        model = self.model if model is None else model
+        image, K, pose = sample.image_b3hw, sample.K_b33, sample.world_T_cam
         if sample.encoded is not None:  # decoder-cell: only the recurrent cell and the decoder run
             skips, bottom = sample.encoded
             if self.predictor.is_fusion:
@@ -761,7 +799,12 @@ class OnlineAdapter:
                 src_halves = [model.features(src)[0] for src in sample.src_images]
             inverse_depths = model.step(features, src_halves, pose, sample.src_poses, K, image, sample.state,
                                         hooks=self._hooks).depth.inverse_depths
-        src_T_refs = [geometry.relative_pose(p, pose) for p in sample.src_poses]
+        return self._keyframe_loss(sample, inverse_depths)
+
+    def _keyframe_loss(self, sample: _OnlineSample, inverse_depths: list[torch.Tensor]) -> torch.Tensor:
+        """:func:`~videomvs.train.selfsup.selfsup_loss` of the keyframe's predicted inverse depths (all scales)."""
+        K = sample.K_b33
+        src_T_refs = [geometry.relative_pose(p, sample.world_T_cam) for p in sample.src_poses]
         loss, _ = selfsup_loss(sample.rgb_b3hw, sample.src_rgb, [inv.to(K.dtype) for inv in inverse_depths],
                                src_T_refs, K, self.settings.loss, identity_error_b1hw=sample.identity)
         return loss
@@ -769,9 +812,19 @@ class OnlineAdapter:
     def _adapt_once(self, sample: _OnlineSample) -> bool:
         """One guarded Adam step on ``sample`` and ``replay`` earlier keyframes; False when the guard restored the
         weights instead."""
+        s = self.settings
+        base_value = None
+        if s.base_check:
+            with torch.no_grad():
+                base_value = float(self._sample_loss(sample, self._base_model))
+            self.stats.base_losses.append(base_value)
         loss = self._sample_loss(sample)
         value = float(loss.detach())  # the guard watches the current keyframe
-        s = self.settings
+        if base_value is not None and math.isfinite(value) and base_value < (1.0 - s.base_margin) * value:
+            self.reset_to_base()
+            self.stats.losses.append(base_value)
+            self.recent.append(base_value)
+            return False
         spike = not math.isfinite(value) or (
             len(self.recent) >= s.spike_warmup and value > s.spike_factor * statistics.median(self.recent))
         self.stats.losses.append(value)
@@ -805,6 +858,15 @@ class OnlineAdapter:
         for p, base in zip(self.params, self._base):
             p.copy_(base) if a == 1.0 else p.lerp_(base, a)
 
+    def reset_to_base(self) -> None:
+        """Put back the base weights (the ones the stream started with) and reset Adam's moments."""
+        with torch.no_grad():
+            for p, base in zip(self.params, self._base):
+                p.copy_(base)
+        self._good = [p.detach().clone() for p in self.params]
+        self.optimizer = _adam(self.params, self.settings.lr)
+        self.stats.resets += 1
+
     def restore_last_good(self) -> None:
         """Put back the weights of the last keyframe whose loss passed the guard and reset Adam's moments."""
         with torch.no_grad():
@@ -830,8 +892,8 @@ def check_predict_adapt(cfg) -> None:
                           "network that cannot be trained); its updates use bf16 autocast where the CPU has it")
     if getattr(cfg, "backend", "torch") != "torch":
         raise ConfigError("--adapt online trains the PyTorch network: it needs --backend torch")
-    if not cfg.adapt_lr > 0 or cfg.adapt_every < 1 or cfg.adapt_steps < 1:
-        raise ConfigError("--adapt-lr must be positive, --adapt-every and --adapt-steps at least 1")
+    if not cfg.adapt_lr > 0 or cfg.adapt_every < 1 or cfg.adapt_steps < 1 or cfg.adapt_warmup < 1:
+        raise ConfigError("--adapt-lr must be positive, --adapt-every, --adapt-steps and --adapt-warmup at least 1")
     if not 0.0 <= cfg.adapt_anchor <= 1.0:
         raise ConfigError(f"--adapt-anchor must be between 0 and 1, got {cfg.adapt_anchor}")
 
@@ -841,4 +903,5 @@ def online_adapter_for(predictor, cfg) -> OnlineAdapter:
     --adapt-steps``."""
     return OnlineAdapter(predictor, OnlineAdaptSettings(params=cfg.adapt_params, lr=cfg.adapt_lr,
                                                         every=cfg.adapt_every, steps=cfg.adapt_steps,
-                                                        anchor=cfg.adapt_anchor))
+                                                        anchor=cfg.adapt_anchor, warmup=cfg.adapt_warmup,
+                                                        base_check=cfg.adapt_base_check))

@@ -35,8 +35,9 @@ class AdaptConfig:
     """Weights to start from (.safetensors). Default: the bundled weights of --network."""
     network: Literal["fusion", "pair"] | None = None
     """Network; default: the one stored in --weights, else fusion."""
-    steps: int = 240
-    """Adam steps (one window of --subsequence consecutive keyframes each)."""
+    steps: int = 480
+    """Adam steps (one window of --subsequence consecutive keyframes each). 480 fits the 373-frame HoloLens scene in
+    5 minutes on a 2-core CPU (docs/adaptation.md)."""
     lr: float = 5e-5
     """Adam learning rate (after a 10-step linear warm-up)."""
     params: Literal["all", "decoder-cell", "norm"] = "all"

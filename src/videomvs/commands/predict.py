@@ -82,16 +82,23 @@ class PredictConfig:
     adapt: Literal["off", "online"] = "off"
     """online: adapt the network to the scene while streaming, self-supervised (photometric reprojection of the
     measurement frames; no ground truth): each keyframe is predicted, the weights are pulled part of the way back
-    to the base weights (--adapt-anchor), an Adam step is taken on the keyframe, and it is decoded again with the
+    to the base weights (--adapt-anchor), the keyframe is scored with the base weights too (they come back when
+    they do better, --adapt-base-check), an Adam step is taken on the keyframe, and it is decoded again with the
     updated weights before it is written; a loss-spike guard restores the last good weights
     (docs/adaptation.md). float32/float64, online buffer only."""
     adapt_params: Literal["all", "decoder-cell", "norm"] = "decoder-cell"
     """With --adapt online: which parameters learn (decoder-cell: decoder and recurrent cell, the cheapest)."""
-    adapt_lr: float = 3e-4
-    """With --adapt online: Adam learning rate (constant)."""
+    adapt_lr: float = 1e-4
+    """With --adapt online: Adam learning rate (constant after --adapt-warmup)."""
     adapt_anchor: float = 0.2
     """With --adapt online: before each keyframe's update the weights become base + (1 - anchor) x (weights -
     base): 0 lets the updates accumulate freely, 1 starts every keyframe from the base weights again."""
+    adapt_warmup: int = 20
+    """With --adapt online: the learning rate rises linearly over the first N updates (Adam's first steps move
+    every weight by about the learning rate; 1 = no warm-up)."""
+    adapt_base_check: bool = True
+    """With --adapt online: score each keyframe with the base weights too, and go back to them when they give a
+    lower self-supervised loss than the adapted ones."""
     adapt_every: int = 1
     """With --adapt online: adapt on every N-th keyframe (N > 1 lowers the cost per keyframe)."""
     adapt_steps: int = 1
