@@ -146,6 +146,21 @@ def plot(results: dict, path: Path) -> None:
     fig.savefig(path, dpi=110)
 
 
+def merge_runs(folders: list[Path], scene_order: list[str], out: Path) -> dict:
+    """Join the ``adaptation.json`` of runs split over cores (one mode or scene each) into ``out``; returns the
+    scenes, in ``scene_order`` first."""
+    runs = [json.loads((d / "adaptation.json").read_text()) for d in folders]
+    results: dict = {}
+    for run in runs:
+        for name, modes in run["scenes"].items():
+            results.setdefault(name, {}).update(modes)
+    order = {name: k for k, name in enumerate(scene_order)}
+    results = dict(sorted(results.items(), key=lambda item: order.get(item[0], len(order))))
+    summary = {"merged_from": [str(d) for d in folders], "runs": [r["args"] for r in runs], "scenes": results}
+    out.write_text(json.dumps(summary, indent=1))
+    return results
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", type=Path, required=True)
@@ -188,19 +203,13 @@ def main() -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     results: dict = {}
     if args.merge is not None:
-        runs = [json.loads((d / "adaptation.json").read_text()) for d in args.merge]
-        for run in runs:
-            for name, modes in run["scenes"].items():
-                results.setdefault(name, {}).update(modes)
-        order = {name: k for k, name in enumerate(args.scenes)}
-        results = dict(sorted(results.items(), key=lambda item: order.get(item[0], len(order))))
-        summary = {"merged_from": [str(d) for d in args.merge], "runs": [r["args"] for r in runs], "scenes": results}
-        (args.out / "adaptation.json").write_text(json.dumps(summary, indent=1))
-    for name in args.scenes if args.merge is None else []:
-        results[name] = measure_scene(name, scene_path(name, args.cache, args.synthetic_frames), args)
-        summary = {"threads": torch.get_num_threads(), "args": {k: str(v) for k, v in vars(args).items()},
-                   "scenes": results}
-        (args.out / "adaptation.json").write_text(json.dumps(summary, indent=1))
+        results = merge_runs(args.merge, args.scenes, args.out / "adaptation.json")
+    else:
+        for name in args.scenes:
+            results[name] = measure_scene(name, scene_path(name, args.cache, args.synthetic_frames), args)
+            summary = {"threads": torch.get_num_threads(), "args": {k: str(v) for k, v in vars(args).items()},
+                       "scenes": results}
+            (args.out / "adaptation.json").write_text(json.dumps(summary, indent=1))
     plot(results, args.out / "adaptation.png")
     print("| scene | mode | abs_rel | δ<1.25 | ms/kf |")
     for name, r in results.items():

@@ -357,6 +357,18 @@ def test_predict_adapt_online_cli(synthetic_scene, tmp_path, capsys):
     assert not json.loads((out / "config.json").read_text())["online_adaptation"]["settings"]["base_check"]
 
 
+def test_cli_defaults_are_the_settings_defaults():
+    """The commands keep torch out of their imports, so their defaults are written twice: they must agree."""
+    from videomvs.adapt import AdaptSettings, OnlineAdaptSettings
+    from videomvs.commands.adapt import AdaptConfig
+    from videomvs.commands.predict import PredictConfig
+
+    for field in ("steps", "lr", "params", "subsequence", "measurement_frames", "amp"):
+        assert getattr(AdaptConfig, field) == getattr(AdaptSettings, field), field
+    for field in ("params", "lr", "anchor", "warmup", "base_check", "every", "steps"):
+        assert getattr(PredictConfig, f"adapt_{field}") == getattr(OnlineAdaptSettings, field), field
+
+
 def test_pair_network_adapts_offline_and_online(synthetic_scene):
     from videomvs.adapt import AdaptSettings, OnlineAdapter, OnlineAdaptSettings, adapt_model, load_scene_without_depth
     from videomvs.online import OnlineDepthPredictor, predict_scene

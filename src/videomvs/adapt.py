@@ -652,10 +652,16 @@ class OnlineAdapter:
         self.recent: deque[float] = deque(maxlen=settings.spike_window)
         self.stats = OnlineAdaptStats()
         self._good = [p.detach().clone() for p in self.params]
-        self._base = [p.detach().clone() for p in self.params] if settings.anchor > 0 or settings.base_check else []
         self._base_model = None
         if settings.base_check:  # a frozen copy of the starting weights, to score each keyframe with
             self._base_model = copy.deepcopy(self.model).requires_grad_(False)
+            names = {id(p): name for name, p in self.model.named_parameters()}
+            frozen = dict(self._base_model.named_parameters())
+            self._base = [frozen[names[id(p)]].detach() for p in self.params]  # the same tensors, not a 2nd copy
+        elif settings.anchor > 0:
+            self._base = [p.detach().clone() for p in self.params]
+        else:
+            self._base = []
         self._keyframes = 0
         self.memory: deque[_OnlineSample] = deque(maxlen=settings.memory)
         self._rng = np.random.default_rng(0)
@@ -711,9 +717,8 @@ class OnlineAdapter:
             bottom = hidden
         decoded = model.decode(image, skips, bottom.to(skips[0].dtype))
         if self.settings.accept_check and stepped and self.stats.losses:
-            if not float(self._keyframe_loss(sample, decoded.inverse_depths)) <= self.stats.losses[-1]:  # the step made this keyframe worse: undo it
-                for p, good in zip(self.params, self._good):
-                    p.copy_(good)
+            if not float(self._keyframe_loss(sample, decoded.inverse_depths)) <= self.stats.losses[-1]:
+                self._load_params(self._good)  # the step made this keyframe worse: undo it (Adam's moments stay)
                 self.stats.rejected += 1
                 return prediction
         depth = decoded.depth_full
@@ -810,8 +815,8 @@ class OnlineAdapter:
         return loss
 
     def _adapt_once(self, sample: _OnlineSample) -> bool:
-        """One guarded Adam step on ``sample`` and ``replay`` earlier keyframes; False when the guard restored the
-        weights instead."""
+        """One guarded Adam step on ``sample`` and ``replay`` earlier keyframes; False when the base check or the
+        loss-spike guard put other weights back instead."""
         s = self.settings
         base_value = None
         if s.base_check:
@@ -858,20 +863,22 @@ class OnlineAdapter:
         for p, base in zip(self.params, self._base):
             p.copy_(base) if a == 1.0 else p.lerp_(base, a)
 
+    @torch.no_grad()
+    def _load_params(self, values: Sequence[torch.Tensor]) -> None:
+        """Copy ``values`` into the trainable parameters (same order)."""
+        for p, value in zip(self.params, values):
+            p.copy_(value)
+
     def reset_to_base(self) -> None:
         """Put back the base weights (the ones the stream started with) and reset Adam's moments."""
-        with torch.no_grad():
-            for p, base in zip(self.params, self._base):
-                p.copy_(base)
-        self._good = [p.detach().clone() for p in self.params]
+        self._load_params(self._base)
+        self._good = list(self._base)  # read only: the next healthy step replaces the list
         self.optimizer = _adam(self.params, self.settings.lr)
         self.stats.resets += 1
 
     def restore_last_good(self) -> None:
         """Put back the weights of the last keyframe whose loss passed the guard and reset Adam's moments."""
-        with torch.no_grad():
-            for p, good in zip(self.params, self._good):
-                p.copy_(good)
+        self._load_params(self._good)
         self.optimizer = _adam(self.params, self.settings.lr)
         self.stats.restores += 1
 
