@@ -13,19 +13,24 @@ import tyro
 
 from videomvs.convert.common import ConvertOptions
 
-Format = Literal["scannet", "7scenes", "tum", "iclnuim", "rgbdscenes", "colmap", "nerfstudio"]
+Format = Literal["scannet", "7scenes", "tum", "iclnuim", "rgbdscenes", "colmap", "nerfstudio", "3dscannerapp",
+                 "strayscanner", "record3d", "arkitscenes", "video"]
 
 
 @dataclass
 class ConvertConfig:
-    """Convert ScanNet / 7-Scenes / TUM RGB-D / ICL-NUIM / RGB-D Scenes v2 / COLMAP / nerfstudio input."""
+    """Convert ScanNet / 7-Scenes / TUM RGB-D / ICL-NUIM / RGB-D Scenes v2 / COLMAP / nerfstudio input, a phone
+    capture (3D Scanner App, Stray Scanner, Record3D .r3d), an ARKitScenes sequence, or a video file with poses
+    (docs/datasets.md, docs/captures.md)."""
 
     format: tyro.conf.Positional[Format]
     """Input format."""
     src: tyro.conf.Positional[Annotated[Path, tyro.conf.arg(metavar="SRC")]]
-    """Input: a dataset root, a scene/sequence folder or file (.sens, transforms.json), or a COLMAP project."""
+    """Input: a dataset root, a scene/sequence folder or file (.sens, transforms.json, .r3d, .mp4), or a COLMAP
+    project."""
     out: Path
-    """Output folder: dataset formats write OUT/<scene name>, capture formats (colmap, nerfstudio) write OUT. It may
+    """Output folder: dataset formats (and arkitscenes) write OUT/<scene name>, capture formats (colmap, nerfstudio,
+    3dscannerapp, strayscanner, record3d, video) write OUT. It may
     not be the source folder or contain it (nor --images-dir, --depth-dir, --rendered-depth); one conversion at a
     time per OUT (lock file .OUT.lock beside it)."""
     conversion: tyro.conf.OmitArgPrefixes[ConvertOptions] = field(default_factory=ConvertOptions)
@@ -42,7 +47,8 @@ def run(config: ConvertConfig) -> int:
     # the output folder: never the source (or around it), one run at a time; checked before anything is read
     source, options = config.src, config.conversion  # a missing source is reported by the converter
     source_folder = source if source.is_dir() else (source.parent if source.exists() else None)
-    refuse_overlap(config.out, inputs=[source_folder, options.images_dir, options.depth_dir, options.rendered_depth])
+    refuse_overlap(config.out, inputs=[source_folder, options.images_dir, options.depth_dir, options.rendered_depth,
+                                   options.poses, options.intrinsics_file])
     if config.out.exists() and not config.out.is_dir():
         raise ConfigError(f"--out {config.out} is an existing file; expected a folder")
     with output_lock(config.out):

@@ -23,6 +23,11 @@ FORMATS: dict[str, tuple[str, bool]] = {
     "rgbdscenes": ("videomvs.convert.rgbdscenes", True),
     "colmap": ("videomvs.convert.colmap", False),
     "nerfstudio": ("videomvs.convert.nerfstudio", False),
+    "3dscannerapp": ("videomvs.convert.scanner3d", False),
+    "strayscanner": ("videomvs.convert.strayscanner", False),
+    "record3d": ("videomvs.convert.record3d", False),
+    "arkitscenes": ("videomvs.convert.arkitscenes", True),
+    "video": ("videomvs.convert.video", False),
 }
 
 
@@ -44,8 +49,9 @@ def convert(fmt: str, src: str | Path, out: str | Path, options: ConvertOptions 
             log: Callable[[str], None] = print) -> list[SceneResult]:
     """Convert the scene(s) of format ``fmt`` found at ``src``.
 
-    Dataset formats (scannet, 7scenes, tum, iclnuim, rgbdscenes) write each scene to ``out/<scene name>``;
-    capture formats (colmap, nerfstudio) write their one scene to ``out`` itself.
+    Dataset formats (scannet, 7scenes, tum, iclnuim, rgbdscenes, arkitscenes) write each scene to
+    ``out/<scene name>``; capture formats (colmap, nerfstudio, 3dscannerapp, strayscanner, record3d, video) write
+    their one scene to ``out`` itself.
 
     Args:
         fmt: one of :data:`FORMATS`.

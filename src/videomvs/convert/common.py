@@ -73,7 +73,8 @@ class ConvertOptions:
     rendered_depth: Path | None = None
     """7scenes: folder of rendered depth maps (registered to colour) used instead of the raw Kinect depth."""
     max_time_gap: float = 0.02
-    """tum: largest timestamp gap in seconds when pairing depth with colour and ground-truth poses."""
+    """tum, video, arkitscenes: largest timestamp gap in seconds when pairing frames with poses (and, for tum,
+    depth with colour)."""
     tum_intrinsics: Literal["camera", "official"] = "camera"
     """tum: 'camera' = freiburg1/2/3 calibration from the sequence name; 'official' = 525/525/320/240."""
     intrinsics: tuple[float, float, float, float] | None = None
@@ -90,6 +91,22 @@ class ConvertOptions:
     """colmap: folder of the images named in images.txt (default: images/ beside sparse/)."""
     half_pixel: bool = True
     """colmap/nerfstudio: subtract 0.5 px from cx, cy (their pixel centres are at +0.5; ours at integers)."""
+    min_confidence: int = 1
+    """3dscannerapp/strayscanner/record3d/arkitscenes: drop LiDAR depth pixels whose ARKit confidence is below this
+    (0 low, 1 medium, 2 high; 0 keeps every pixel)."""
+    max_fps: float | None = None
+    """Capture formats with timestamps (video, strayscanner, record3d, arkitscenes, 3dscannerapp): keep at most this
+    many frames per second of capture time, after --frame-skip (e.g. 10 for a 60 fps capture)."""
+    poses: Path | None = None
+    """video: camera poses, camera-to-world: a TUM-style trajectory (timestamp tx ty tz qx qy qz qw, matched to the
+    frame times) or one row-major 4x4 (16 numbers) per line, one line per video frame."""
+    intrinsics_file: Path | None = None
+    """video: a K.txt (3x3, 9 numbers) for the video's frame size (or give --intrinsics FX FY CX CY)."""
+    pose_axes: Literal["opencv", "opengl"] = "opencv"
+    """video: camera axes of --poses: opencv (x right, y down, looking along +z) or opengl (ARKit, ARCore,
+    nerfstudio: x right, y up, looking along -z)."""
+    time_offset: float | None = None
+    """video: trajectory time of the first video frame (default: the first timestamp of a TUM-style --poses)."""
 
     def __post_init__(self) -> None:
         if self.frame_skip < 1:
@@ -104,6 +121,12 @@ class ConvertOptions:
             raise ConfigError(f"--depth-unit must be a positive number of metres, got {self.depth_unit}")
         if not (self.scale > 0 and math.isfinite(self.scale)):
             raise ConfigError(f"--scale must be a positive finite factor, got {self.scale}")
+        if self.min_confidence not in (0, 1, 2):
+            raise ConfigError(f"--min-confidence must be 0, 1 or 2 (low, medium, high), got {self.min_confidence}")
+        if self.max_fps is not None and not (self.max_fps > 0 and math.isfinite(self.max_fps)):
+            raise ConfigError(f"--max-fps must be a positive number of frames per second, got {self.max_fps}")
+        if self.pose_axes not in ("opencv", "opengl"):
+            raise ConfigError(f"--pose-axes must be 'opencv' or 'opengl', got {self.pose_axes!r}")
         if self.intrinsics is not None:
             fx, fy, cx, cy = self.intrinsics
             if not all(math.isfinite(v) for v in self.intrinsics) or fx <= 0 or fy <= 0:
