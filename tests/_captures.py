@@ -184,7 +184,7 @@ def write_arkitscenes(root: Path, cap: Capture, video_id: str = "41069025") -> P
         conf_full = cv2.resize(confidence_map(cap.depth_mm(i).shape), (W, H), interpolation=cv2.INTER_NEAREST)
         (seq / "confidence" / f"{name}.png").write_bytes(_png(conf_full))
         (seq / "lowres_wide_intrinsics" / f"{name}.pincam").write_text(
-            f"{W} {H} {K[0, 0]!r} {K[1, 1]!r} {K[0, 2]!r} {K[1, 2]!r}\n")
+            f"{W} {H} " + " ".join(repr(float(v)) for v in (K[0, 0], K[1, 1], K[0, 2], K[1, 2])) + "\n")
         cam_T_world = np.linalg.inv(cap.world_T_cam[i])  # the .traj holds world -> camera (OpenCV axes)
         rvec = cv2.Rodrigues(cam_T_world[:3, :3])[0].reshape(3)
         lines.append(" ".join([stamp, *(repr(float(v)) for v in (*rvec, *cam_T_world[:3, 3]))]))

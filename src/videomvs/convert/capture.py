@@ -91,6 +91,33 @@ def aligned_depth(depth_mm: np.ndarray, confidence: np.ndarray | None, image_siz
     return fit_depth(mask_by_confidence(depth_mm, confidence, min_confidence, where), image_size)
 
 
+class FrameThinner:
+    """``--frame-skip`` and ``--max-fps`` for frames that arrive one by one (a video decoder).
+
+    Args:
+        frame_skip: keep source indices divisible by it.
+        max_fps: keep a frame only when ``1/max_fps`` seconds of capture time passed since the last kept one
+            (None: no limit).
+    """
+
+    def __init__(self, frame_skip: int, max_fps: float | None) -> None:
+        self.frame_skip = frame_skip
+        self.max_fps = max_fps
+        self._last: float | None = None
+
+    def keep(self, index: int, time: float | None) -> bool:
+        """Whether source frame ``index`` captured at ``time`` seconds is kept (call in capture order)."""
+        if index % self.frame_skip:
+            return False
+        if self.max_fps is not None:
+            if time is None:
+                raise SceneError("--max-fps needs frame times, which this capture does not record")
+            if self._last is not None and time - self._last < (1.0 / self.max_fps) * (1 - 1e-6):
+                return False
+            self._last = float(time)
+        return True
+
+
 def keep_frames(indices: Sequence[int], times: Sequence[float] | None, frame_skip: int,
                 max_fps: float | None) -> list[int]:
     """The positions (into ``indices``) of the frames that ``--frame-skip`` and ``--max-fps`` keep.
@@ -99,25 +126,14 @@ def keep_frames(indices: Sequence[int], times: Sequence[float] | None, frame_ski
         indices: source frame indices (the numbers frame names carry), in capture order.
         times: capture time of each frame in seconds (needed with ``max_fps``), or None.
         frame_skip: keep source indices divisible by it.
-        max_fps: keep a frame only when ``1/max_fps`` seconds passed since the last kept one (None: all).
+        max_fps: at most this many frames per second of capture time (None: all).
 
     Returns:
         Positions of the kept frames, in order.
     """
-    kept: list[int] = []
-    last = None
-    for pos, index in enumerate(indices):
-        if index % frame_skip:
-            continue
-        if max_fps is not None:
-            if times is None:
-                raise SceneError("--max-fps needs frame times, which this capture does not record")
-            t = float(times[pos])
-            if last is not None and t - last < (1.0 / max_fps) * (1 - 1e-6):
-                continue
-            last = t
-        kept.append(pos)
-    return kept
+    thinner = FrameThinner(frame_skip, max_fps)
+    return [pos for pos, index in enumerate(indices)
+            if thinner.keep(index, None if times is None else float(times[pos]))]
 
 
 def skipped_note(count: int, what: str) -> list[str]:
