@@ -3,7 +3,7 @@ PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
-EXTRAS ?= test,viz,recon,rerun,train,onnx
+EXTRAS ?= test,viz,recon,rerun,train,onnx,capture
 # Furniture models and photos of `--world rooms` (Debian packages), and the sweethome3d jar (floor/wall textures),
 # extracted from its .deb without installing it (the package would pull Java).
 ASSET_PKGS := sweethome3d-furniture plasma-workspace-wallpapers gnome-backgrounds
