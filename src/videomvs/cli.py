@@ -36,6 +36,7 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "convert": ("videomvs.commands.convert", "ConvertConfig", "convert a dataset or capture into the scene layout"),
     "evaluate-suite": ("videomvs.commands.evaluate_suite", "EvaluateSuiteConfig", "evaluate every scene under a root, paper-style tables"),
     "fuse": ("videomvs.commands.fuse", "FuseConfig", "TSDF-fuse depth maps into a coloured mesh"),
+    "reconstruct": ("videomvs.commands.reconstruct", "ReconstructConfig", "from a capture to a mesh: convert, check, predict, fuse, video"),
     "mesh-metrics": ("videomvs.commands.mesh_metrics", "MeshMetricsConfig", "accuracy/completeness/F-score of a mesh against a reference"),
     "video": ("videomvs.commands.video", "VideoConfig", "write an mp4 of input | prediction | ground truth | error"),
     "train": ("videomvs.commands.train", "TrainConfig", "train the pair or fusion network"),

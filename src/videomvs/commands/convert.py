@@ -35,6 +35,9 @@ class ConvertConfig:
     time per OUT (lock file .OUT.lock beside it)."""
     conversion: tyro.conf.OmitArgPrefixes[ConvertOptions] = field(default_factory=ConvertOptions)
     """The conversion options (one definition with the library's :class:`ConvertOptions`)."""
+    check: bool = False
+    """After converting, print the capture checks of each scene (field of view, image size, depth range, keyframes,
+    baseline, pose convention against what the bundled weights were trained on; videomvs.capture_checks)."""
 
 
 def run(config: ConvertConfig) -> int:
@@ -57,6 +60,11 @@ def run(config: ConvertConfig) -> int:
     for r in results:
         if r.status == "skipped":  # converted scenes were fully validated before their rename
             load_scene(r.path, check_files=False)
+    if config.check:
+        from videomvs.capture_checks import check_scene, format_checks
+
+        for r in results:
+            print(f"{r.path}: " + format_checks(check_scene(load_scene(r.path, check_files=False))))
     n_conv = sum(r.status == "converted" for r in results)
     print(f"done: {n_conv} scene(s) converted, {len(results) - n_conv} already complete, in {config.out}")
     return 0
