@@ -221,3 +221,26 @@ def assert_round_trip(scene, cap: Capture, indices: list[int], K_scale: tuple[fl
             want = cap.depth_mm(i).astype(np.int32)
             want[:4, :4] = 0  # the low-confidence block is dropped (default --min-confidence 1)
             np.testing.assert_array_equal(got[::DEPTH_DOWN, ::DEPTH_DOWN], want)
+
+
+def assert_consistent(scene, wrong: str = "flip") -> None:
+    """The converted poses agree with the depth across views, and a wrong convention would not: the camera's
+    y/z axes flipped (ARKit axes read as OpenCV), or (``wrong="invert"``) world-to-camera read as camera-to-world."""
+    from videomvs.capture_checks import FLIP_YZ, GOOD_AGREEMENT, pose_agreement, wide_pairs
+
+    poses = list(scene.world_T_cam)
+    depths = [scene.depth(i) for i in range(len(scene))]
+    pairs = wide_pairs(scene.world_T_cam)
+    assert pose_agreement(depths, poses, scene.K, pairs) > 0.9
+    bad = [p @ FLIP_YZ for p in poses] if wrong == "flip" else [np.linalg.inv(p) for p in poses]
+    assert pose_agreement(depths, bad, scene.K, pairs) < GOOD_AGREEMENT
+
+
+def cli_error(capsys, args: list[str]) -> str:
+    """Run the CLI expecting exit status 2 and exactly one error line; returns it."""
+    from videomvs.cli import main
+
+    assert main(args) == 2
+    err = [line for line in capsys.readouterr().err.replace("\r", "\n").splitlines() if "error:" in line]
+    assert len(err) == 1, err
+    return err[0]
