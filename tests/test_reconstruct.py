@@ -78,3 +78,5 @@ def test_output_rules(tmp_path, cap, capsys):
     assert sorted(p.name for p in out.iterdir()) == ["mine.txt"]
     assert main(["reconstruct", str(src), "--out", str(src), "--format", "3dscannerapp"]) == 2
     assert "is the input" in capsys.readouterr().err
+    assert main(["reconstruct", str(src), "--out", str(tmp_path / "r2"), "--conversion.max-fps", "5"]) == 2
+    assert "need --format" in capsys.readouterr().err and not (tmp_path / "r2").exists()

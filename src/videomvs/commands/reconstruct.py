@@ -122,6 +122,10 @@ def run(cfg: ReconstructConfig) -> int:
     from videomvs.outputs import absolute, output_folder, refuse_overlap
     from videomvs.recon._open3d import require_open3d
 
+    if cfg.format is None and cfg.conversion != ConvertOptions():
+        from videomvs.errors import ConfigError
+
+        raise ConfigError("--conversion.* options need --format FORMAT (without it SRC is a scene, not converted)")
     refuse_overlap(cfg.out, scene=None if cfg.format else cfg.src,
                    inputs=[cfg.src, cfg.conversion.poses, cfg.conversion.intrinsics_file])
     require_open3d()  # the mesh is the point: fail before converting and predicting
