@@ -59,7 +59,8 @@ def scene_path(name: str, cache: Path, frames: int) -> Path:
 def run_predictions(model, scene, size, adapter_settings: OnlineAdaptSettings | None = None,
                     max_frames: int | None = None) -> dict:
     """Predict the scene online (optionally adapting), score each keyframe; returns means, per-keyframe, timing."""
-    predictor = OnlineDepthPredictor(model, scene.K, scene.image_size, network_size=size)
+    predictor = OnlineDepthPredictor(model, scene.K, scene.image_size, network_size=size,
+                                     dtype="float32-exact")  # the network as the adapter trains it, in both arms
     stepper = predictor if adapter_settings is None else OnlineAdapter(predictor, adapter_settings)
     rows, names, seconds = [], [], 0.0
     start = time.perf_counter()

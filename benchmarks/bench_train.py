@@ -1,6 +1,6 @@
-"""Training throughput on this machine: seconds per optimiser step, float32 vs the fast CPU path (bf16 autocast,
-channels-last model, fused cost volume), in one run, the two interleaved step by step so that both see the same
-machine load.
+"""Training throughput on this machine: seconds per optimiser step, float32 (as it is and channels-last) vs the bf16
+fast CPU path (bf16 autocast, channels-last model, fused cost volume), in one run, interleaved step by step so that
+all see the same machine load; the CPU is named on the first line.
 
 Each configuration runs the project's training objective (:mod:`videomvs.train.objectives`) + backward + Adam on
 random images with a plausible pose pair / subsequence and constant-ish depth (throughput does not depend on the
@@ -8,7 +8,7 @@ values). Rows: small pair (batch 8, 128²), paper pair (batch 4, 256²), and one
 (batch 1 × 8 frames at the preset's training size; the paper's official batch is 4 on a GPU).
 
     .venv/bin/python benchmarks/bench_train.py            # all rows, median of 5 steps after 2 warm-up steps
-    .venv/bin/python benchmarks/bench_train.py --rows small-pair --steps 10
+    .venv/bin/python benchmarks/bench_train.py --rows small-pair --steps 10 --variants fp32 fp32-cl
 """
 
 from __future__ import annotations
@@ -43,13 +43,19 @@ def _batch(batch: int, frames: int, size: int, seed: int = 0) -> tuple[torch.Ten
     return images, depths, poses, K
 
 
-def _setup(row: str, fast: bool):
+VARIANTS = {"fp32": (False, None), "fp32-cl": (True, None), "bf16": (True, torch.bfloat16)}
+"""name → (channels-last model, autocast dtype): float32 as it is, float32 channels-last (what ``--amp off`` trains
+with on the CPU), the bf16 fast path."""
+
+
+def _setup(row: str, variant: str):
     preset, network, batch, frames, size = ROWS[row]
+    channels_last, amp_dtype = VARIANTS[variant]
     torch.manual_seed(0)
     model = build_network(network, **PRESETS[preset]).train()
-    if fast:
+    if channels_last:
         model.to(memory_format=torch.channels_last)
-    objective = make_objective(model, network, amp_dtype=torch.bfloat16 if fast else None)
+    objective = make_objective(model, network, amp_dtype=amp_dtype)
     optimizer = torch.optim.Adam(model.parameters(), lr=1e-4)
     return objective, optimizer, _batch(batch, frames, size)
 
@@ -69,24 +75,29 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=5, help="measured steps per variant")
     parser.add_argument("--warmup", type=int, default=2)
     parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--variants", nargs="+", choices=list(VARIANTS), default=list(VARIANTS),
+                        help="what to time side by side (bf16 is emulated, and slow, on CPUs without native bf16)")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
+    from videomvs import cpu
+
+    print(f"CPU: {cpu.cpu_capabilities().describe()}")
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads; median s/step over {args.steps} steps")
-    print("| configuration | float32 s/step | bf16 fast path s/step | speed-up |")
-    print("|---|---|---|---|")
+    print("| configuration | " + " | ".join(f"{n} s/step" for n in args.variants) + " |")
+    print("|---|" + "---|" * len(args.variants))
     for row in args.rows:
-        variants = {name: _setup(row, fast) for name, fast in (("fp32", False), ("bf16", True))}
+        variants = {name: _setup(row, name) for name in args.variants}
         times: dict[str, list[float]] = {name: [] for name in variants}
         for i in range(args.warmup + args.steps):
             for name, (objective, optimizer, data) in variants.items():
                 t = _step(objective, optimizer, data)
                 if i >= args.warmup:
                     times[name].append(t)
-        fp32, bf16 = (float(np.median(times[n])) for n in ("fp32", "bf16"))
         preset, network, batch, frames, size = ROWS[row]
         what = f"{preset} {network}, batch {batch}" + (f" × {frames} frames" if frames > 2 else " pairs") + f", {size}²"
-        print(f"| {what} | {fp32:.2f} | {bf16:.2f} | {fp32 / bf16:.1f}× |", flush=True)
+        print(f"| {what} | " + " | ".join(f"{float(np.median(times[n])):.2f}" for n in args.variants) + " |",
+              flush=True)
         del variants
 
 

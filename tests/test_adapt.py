@@ -106,6 +106,38 @@ def test_short_offline_adaptation_lowers_the_photometric_loss(synthetic_scene, n
     assert changed and all(p.requires_grad for p in model.parameters())
 
 
+def test_time_budget_stops_the_steps_and_says_so(synthetic_scene, monkeypatch):
+    """The budget, not --steps, ends the run on a slow CPU: a clock that makes every step last 10 s stops a 60 s
+    budget after a few steps, and the report and the log say so."""
+    import videomvs.adapt as adapt_module
+    from videomvs.adapt import AdaptSettings, adapt_model, load_scene_without_depth
+
+    _, _, model = _bundled_fusion()
+    clock = {"now": 0.0}
+    real_loss = adapt_module.window_loss
+
+    def slow_loss(*args, **kwargs):  # every window (training or measured) takes 10 s of this clock
+        clock["now"] += 10.0
+        return real_loss(*args, **kwargs)
+
+    monkeypatch.setattr(adapt_module, "window_loss", slow_loss)
+    monkeypatch.setattr(adapt_module.time, "perf_counter", lambda: clock["now"])
+    lines: list[str] = []
+    settings = AdaptSettings(steps=50, lr=1e-4, warmup_steps=1, subsequence=2, eval_windows=2, amp="off",
+                             time_budget=100.0)
+    report = adapt_model(model, load_scene_without_depth(synthetic_scene), settings, network_size=SIZE,
+                         progress=False, log=lines.append)
+    # 20 s measuring before, 20 s after: 60 s for steps of 10 s each
+    assert report.stopped_by_budget and 4 <= report.steps <= 6
+    assert report.seconds <= 100.0 + 1e-9
+    assert any(line.startswith(f"time budget: stopping after {report.steps} of 50 steps") for line in lines)
+    unbudgeted = AdaptSettings(steps=3, lr=1e-4, warmup_steps=1, subsequence=2, eval_windows=2, amp="off",
+                               time_budget=None)
+    report = adapt_model(model, load_scene_without_depth(synthetic_scene), unbudgeted, network_size=SIZE,
+                         progress=False, log=lambda _: None)
+    assert report.steps == 3 and not report.stopped_by_budget
+
+
 @pytest.mark.parametrize("params", ["decoder-cell", "norm"])
 def test_parameter_sets(params, synthetic_scene):
     from videomvs.adapt import AdaptSettings, adapt_model, load_scene_without_depth, select_parameters
@@ -179,7 +211,8 @@ def _adapter(scene_dir: Path, **settings):
 
     _, _, model = _bundled_fusion()
     scene = load_scene_without_depth(scene_dir)
-    predictor = OnlineDepthPredictor(model, scene.K, scene.image_size, network_size=SIZE)
+    predictor = OnlineDepthPredictor(model, scene.K, scene.image_size, network_size=SIZE,
+                                     dtype="float32-exact")
     return scene, OnlineAdapter(predictor, OnlineAdaptSettings(amp="off", **settings))
 
 
@@ -326,7 +359,7 @@ def test_online_accept_check_undoes_a_step_that_raises_the_keyframe_loss(synthet
     assert adapter.stats.updates == len(adapted) > 5 and adapter.stats.rejected == adapter.stats.updates
     assert all(torch.equal(p, b) for p, b in zip(adapter.params, base))  # every step was undone
     _, _, model = _bundled_fusion()
-    plain = OnlineDepthPredictor(model, scene.K, scene.image_size, network_size=SIZE)
+    plain = OnlineDepthPredictor(model, scene.K, scene.image_size, network_size=SIZE, dtype="float32-exact")
     for a, b in zip(adapted, (p.depth for p in predict_scene(plain, scene, progress=False))):
         np.testing.assert_allclose(a, b, rtol=1e-5)  # the predictor's own depths, as if nothing had adapted
 
@@ -379,7 +412,8 @@ def test_pair_network_adapts_offline_and_online(synthetic_scene):
     report = adapt_model(model, scene, AdaptSettings(steps=2, subsequence=2, eval_windows=2, amp="off"),
                          network_size=SIZE, progress=False, log=lambda _: None)
     assert report.steps == 2 and np.isfinite(report.loss_after)
-    predictor = OnlineDepthPredictor(model, scene.K, scene.image_size, network_size=SIZE)
+    predictor = OnlineDepthPredictor(model, scene.K, scene.image_size, network_size=SIZE,
+                                     dtype="float32-exact")
     adapter = OnlineAdapter(predictor, OnlineAdaptSettings(params="all", amp="off"))
     predictions = list(predict_scene(adapter, scene, progress=False))
     assert predictions and adapter.stats.updates + adapter.stats.resets == len(predictions)

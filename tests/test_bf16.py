@@ -1,5 +1,9 @@
 """bfloat16 inference: BatchNorm folding, the prepared network's layout and dtypes, accuracy against float32 on real
-frames with the bundled weights and with the official-recipe paper networks, and ``--dtype bfloat16`` end to end."""
+frames with the bundled weights and with the official-recipe paper networks, and ``--dtype bfloat16`` end to end.
+
+The accuracy and end-to-end tests need a CPU with native bf16 (AMX-BF16 / AVX512-BF16): elsewhere bfloat16 is
+emulated, several times slower than float32, and they are skipped with that reason. What a CPU without native bf16
+does with ``--dtype bfloat16`` is tested everywhere, in ``test_precision.py``."""
 
 from __future__ import annotations
 
@@ -11,10 +15,16 @@ import pytest
 import torch
 
 from _conformance import HOLOLENS, VIDEOMVS, build_official_weights
+from videomvs import cpu
 from videomvs.models import build_network
 from videomvs.models.inference import fold_batchnorms, for_inference, full_dtype, torch_dtype
 from videomvs.online import OnlineDepthPredictor
 from videomvs.weights import bundled_weights, load_weights
+
+
+native_bf16 = pytest.mark.skipif(not cpu.bf16_supported(),
+                                 reason="needs a CPU with native bf16 (amx_bf16 or avx512_bf16): emulated bf16 is "
+                                        "several times slower than float32 here")
 
 
 def _randomise_batchnorms(model: torch.nn.Module) -> None:
@@ -57,7 +67,10 @@ def test_prepared_network_layout_and_dtypes():
     head = prepared.decoder.head_full.head[0]
     assert head.weight.dtype == torch.float32  # depth heads stay float32, never rounded
     assert torch.equal(head.weight, model.decoder.head_full[0].weight)
-    assert for_inference(model, torch.float32) is model
+    assert for_inference(model, torch.float64) is model  # float64 runs the network as it is
+    assert for_inference(prepared, torch.bfloat16) is prepared  # a prepared copy is not prepared twice
+    with pytest.raises(ValueError, match="prepared for bfloat16"):
+        for_inference(prepared, torch.float32)
 
 
 def _stream_depths(model, dtype, frames, K, image_size, network_size):
@@ -79,11 +92,12 @@ def _hololens_frames(n: int):
 
 @pytest.mark.shared
 @pytest.mark.slow
+@native_bf16
 def test_bundled_fusion_bf16_close_to_float32_on_hololens():
     scene, frames = _hololens_frames(40)
     model = load_weights(bundled_weights("fusion"))
     size = tuple(model.weights_metadata["provenance"]["input_size"])
-    fp32 = _stream_depths(model, torch.float32, frames, scene.K, scene.image_size, size)
+    fp32 = _stream_depths(model, "float32-exact", frames, scene.K, scene.image_size, size)
     bf16 = _stream_depths(model, torch.bfloat16, frames, scene.K, scene.image_size, size)
     assert len(fp32) == len(bf16) >= 10
     assert [p.index for p in fp32] == [p.index for p in bf16]
@@ -102,6 +116,7 @@ def official(tmp_path_factory):
 
 @pytest.mark.shared
 @pytest.mark.slow
+@native_bf16
 def test_paper_networks_bf16_no_worse_than_a_plain_cast(official):
     """The conformance recipe weights (paper networks, untrained and numerically sensitive: a plain bf16 cast moves
     their depth by ~20 % median) on the fixture's keyframes: the prepared bf16 network is no worse than the plain
@@ -123,6 +138,7 @@ def test_paper_networks_bf16_no_worse_than_a_plain_cast(official):
 
 @pytest.mark.shared
 @pytest.mark.slow
+@native_bf16
 def test_predict_bfloat16_end_to_end(tmp_path):
     out = tmp_path / "bf16"
     proc = subprocess.run(VIDEOMVS + ["predict", str(HOLOLENS), "--out", str(out), "--max-frames", "30",
@@ -135,7 +151,11 @@ def test_predict_bfloat16_end_to_end(tmp_path):
     assert "bfloat16" in json.dumps(config)
 
 
-def test_fused_convolutions_equal_the_plain_modules():
+@pytest.mark.parametrize("dtype, tol", [(torch.float32, 1e-5), (torch.bfloat16, 0.02)])
+@pytest.mark.parametrize("act", [torch.nn.ReLU, torch.nn.ReLU6])
+def test_fused_convolutions_equal_the_plain_modules(dtype, tol, act):
+    """Pre-packed (float32 everywhere; bfloat16 where oneDNN packs it, else the plain fallback) convolution + ReLU /
+    ReLU6 equals the modules it replaces."""
     from videomvs.models.efficientnet import SameConv2d, SameDepthwiseConv2d
     from videomvs.models.inference import FusedConv2d, fuse_convolutions
 
@@ -146,20 +166,23 @@ def test_fused_convolutions_equal_the_plain_modules():
                         ((1, 16, 32, 40), SameConv2d(16, 24, 3, stride=2)),
                         ((1, 24, 33, 41), SameDepthwiseConv2d(24, 5, stride=2)),
                         ((1, 24, 16, 20), SameDepthwiseConv2d(24, 3, stride=1))):
-        block = torch.nn.Sequential(conv, torch.nn.Identity(), torch.nn.ReLU(inplace=True))
-        block = block.to(torch.bfloat16).to(memory_format=torch.channels_last).eval()
-        x = torch.randn(shape).to(torch.bfloat16).contiguous(memory_format=torch.channels_last)
+        block = torch.nn.Sequential(conv, torch.nn.Identity(), act(inplace=True))
+        block = block.to(dtype).to(memory_format=torch.channels_last).eval()
+        x = 4 * torch.randn(shape).to(dtype).contiguous(memory_format=torch.channels_last)
         with torch.inference_mode():
             expected = block(x.clone())
             fused = torch.nn.Sequential(*block)  # same modules, replaced in place below
             assert fuse_convolutions(fused) == 1
-            assert isinstance(fused[0], FusedConv2d) and fused[0].relu and isinstance(fused[2], torch.nn.Identity)
+            assert isinstance(fused[0], FusedConv2d) and isinstance(fused[2], torch.nn.Identity)
+            assert fused[0].activation == ("relu6" if act is torch.nn.ReLU6 else "relu")
             got = fused(x)
             again = fused(x)  # the packed weight is reused
         assert got.shape == expected.shape
-        assert got.is_contiguous(memory_format=torch.channels_last) and got.dtype == torch.bfloat16
-        assert float((got.float() - expected.float()).abs().max()) <= 0.02 * float(expected.abs().max())
+        assert got.is_contiguous(memory_format=torch.channels_last) and got.dtype == dtype
+        assert float((got.float() - expected.float()).abs().max()) <= tol * float(expected.abs().max())
         assert torch.equal(got, again)
+        if act is torch.nn.ReLU6:
+            assert float(got.max()) <= 6.0
 
 
 def test_float32_head_tap_form_equals_the_convolution():

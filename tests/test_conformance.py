@@ -23,6 +23,7 @@ from _conformance import (
 )
 from videomvs.models import FusionState
 from videomvs.models.fpn import FeaturePyramid
+from videomvs.models.inference import for_inference, resolve_precision
 from videomvs.official import convert_official_state, read_official_file
 from videomvs.weights import load_weights, read_metadata
 
@@ -93,8 +94,15 @@ def test_real_official_fpn_file(file, prefix, sha_key):
     assert compared >= 3
 
 
+PRECISIONS = ["float32-exact", "float32"]
+"""The network as it is, and prepared (BatchNorms folded, activations fused, packed channels-last convolutions):
+both within the fixture's tolerances."""
+
+
 @pytest.mark.slow
-def test_pairnet_every_prediction(pairnet):
+@pytest.mark.parametrize("precision", PRECISIONS)
+def test_pairnet_every_prediction(pairnet, precision):
+    pairnet = for_inference(pairnet, resolve_precision(precision))
     ref = fixture("pairnet_hololens.npz")
     assert len(ref["keyframe_index"]) == 12
     with torch.inference_mode():
@@ -115,8 +123,10 @@ def test_pairnet_every_prediction(pairnet):
 
 
 @pytest.mark.slow
-def test_fusionnet_stepwise_every_prediction(fusionnet):
+@pytest.mark.parametrize("precision", PRECISIONS)
+def test_fusionnet_stepwise_every_prediction(fusionnet, precision):
     """Step-wise protocol: each step starts from the fixture's previous depth, pose, hidden and cell."""
+    fusionnet = for_inference(fusionnet, resolve_precision(precision))
     ref = fixture("fusionnet_hololens.npz")
     with torch.inference_mode():
         for p in range(12):

@@ -166,7 +166,7 @@ def test_convert_command_nests_the_library_options():
     from videomvs.commands.convert import ConvertConfig
     from videomvs.convert.common import ConvertOptions
 
-    assert [f.name for f in dataclasses.fields(ConvertConfig)] == ["format", "src", "out", "conversion"]
+    assert [f.name for f in dataclasses.fields(ConvertConfig)] == ["format", "src", "out", "conversion", "check"]
     cfg = parse_config("convert", ConvertConfig, ["tum", "src", "--out", "o", "--size", "640x480",
                                                   "--frame-skip", "3", "--tum-intrinsics", "official"], "convert")
     assert isinstance(cfg.conversion, ConvertOptions)

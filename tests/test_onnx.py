@@ -120,10 +120,11 @@ def test_host_cost_volume_is_the_pytorch_networks(exports, monkeypatch):
     from videomvs.geometry import fused_cost
     from videomvs.weights import bundled_weights, load_weights
 
+    folder = exports["fusion"]  # exported (and checked, which runs the kernel) before the calls are counted
     calls = []
     kernel = fused_cost.fused_cost_volume
     monkeypatch.setattr(fused_cost, "fused_cost_volume", lambda *a, **k: calls.append(1) or kernel(*a, **k))
-    model, network = load_weights(bundled_weights("fusion")), OnnxNetwork(exports["fusion"])
+    model, network = load_weights(bundled_weights("fusion")), OnnxNetwork(folder)
     gen = torch.Generator().manual_seed(2)
     ref, srcs = torch.randn(1, 32, 64, 80, generator=gen), [torch.randn(1, 32, 64, 80, generator=gen) for _ in range(3)]
     poses = [torch.eye(4)[None].clone() for _ in range(3)]

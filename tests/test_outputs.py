@@ -320,18 +320,24 @@ def test_an_interrupt_leaves_the_previous_outputs(scene_factory, weights, tmp_pa
 
 # ----------------------------------------------------------------------------------------------------------------
 # 5. non-finite predictions
-def test_nan_weights_are_a_clear_error(scene_factory, weights, tmp_path, capsys):
+@pytest.mark.parametrize("dtype", ["float32-exact", "float32"])
+def test_nan_weights_are_a_clear_error(scene_factory, weights, tmp_path, capsys, dtype):
+    """The network as it is propagates the NaNs to the depth (refused per keyframe); the prepared one refuses the
+    weights before predicting (its fused ReLU would turn the NaNs into finite, wrong depth)."""
     scene = scene_factory(n=6, width=W, height=H, depth=False)  # no ground truth: no metric trips over the NaNs
     nan = _weights(tmp_path / "nan.safetensors", nan=True)
     out = tmp_path / "out"
-    assert main(predict_args(scene, out, nan)) == 2
+    assert main(predict_args(scene, out, nan) + ["--dtype", dtype]) == 2
     err = capsys.readouterr().err
-    assert "keyframe 00001.png" in err and "not a finite positive depth" in err
+    if dtype == "float32-exact":
+        assert "keyframe 00001.png" in err and "not a finite positive depth" in err
+    else:
+        assert f"{nan}: feature_extractor." in err and "non-finite (NaN/inf) values" in err
     assert not out.exists() and leftovers(tmp_path) == []
     # a failed run into an earlier run's folder leaves it as it was
     assert main(predict_args(scene, out, weights)) == 0
     before = tree_digest(out)
-    assert main(predict_args(scene, out, nan)) == 2
+    assert main(predict_args(scene, out, nan) + ["--dtype", dtype]) == 2
     assert tree_digest(out) == before and leftovers(tmp_path) == []
 
 

@@ -40,10 +40,16 @@ def _check_choices(pred, ref):
 
 @pytest.mark.shared
 @pytest.mark.slow
-def test_predict_pair_float32_equals_official(weights, tmp_path):
+@pytest.mark.parametrize("dtype", ["float32", "float32-exact"])
+def test_predict_pair_float32_equals_official(weights, tmp_path, dtype):
+    """Both float32 paths (prepared: folded, fused, packed; exact: the network as it is) reproduce the official
+    pipeline within the fixture's tolerances; the precision is printed and recorded."""
     out = tmp_path / "pair"
-    proc = _predict([HOLOLENS, "--out", out, "--weights", weights["pair"], "--max-frames", 21])
+    proc = _predict([HOLOLENS, "--out", out, "--weights", weights["pair"], "--max-frames", 21, "--dtype", dtype])
     assert "abs_rel" in proc.stdout  # the printed metrics table
+    assert f"precision: {dtype} (requested)" in proc.stdout
+    recorded = json.loads((out / "config.json").read_text())["precision"]
+    assert recorded["dtype"] == dtype and recorded["prepared"] == (dtype == "float32")
     ref = fixture("pairnet_hololens.npz")
     pred = _load(out)
     _check_choices(pred, ref)
@@ -83,7 +89,7 @@ def test_predict_fusion_float64_end_to_end(weights, tmp_path):
 @pytest.mark.shared
 def test_predict_fusion_float32_first_prediction(weights, tmp_path):
     out = tmp_path / "fusion32"
-    _predict([HOLOLENS, "--out", out, "--weights", weights["fusion"], "--max-frames", 8])
+    _predict([HOLOLENS, "--out", out, "--weights", weights["fusion"], "--max-frames", 8, "--dtype", "float32"])
     ref = fixture("fusionnet_hololens.npz")
     pred = _load(out)
     assert pred["frame_index"][0] == ref["keyframe_index"][0]
@@ -98,7 +104,7 @@ def test_predict_bulk_mode_with_official_index_file(weights, tmp_path):
     official = (HOLOLENS / "indices" / "keyframe+hololens-dataset+000+nmeas+2").read_text().splitlines()
     index.write_text("\n".join(official[:4]) + "\n")
     out = tmp_path / "bulk"
-    _predict([HOLOLENS, "--out", out, "--weights", weights["pair"], "--keyframes", index])
+    _predict([HOLOLENS, "--out", out, "--weights", weights["pair"], "--keyframes", index, "--dtype", "float32"])
     pred = _load(out)
     ref = fixture("pairnet_hololens.npz")
     assert len(pred["names"]) == 4

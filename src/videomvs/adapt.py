@@ -216,6 +216,13 @@ def _adam(params: list[nn.Parameter], lr: float) -> torch.optim.Optimizer:
         return torch.optim.Adam(params, lr=lr)
 
 
+def _amp_line(amp: str, amp_dtype: torch.dtype | None, device: torch.device) -> str:
+    """How the steps' precision was chosen, for the log (:func:`videomvs.cpu.amp_text`, as ``train`` says it)."""
+    from videomvs import cpu
+
+    return cpu.amp_text(amp, "bf16" if amp_dtype == torch.bfloat16 else "off", device.type)
+
+
 def amp_dtype_for(amp: str, device: torch.device) -> torch.dtype | None:
     """Autocast dtype for ``amp``: ``bf16``; ``auto`` = bf16 on CUDA and on CPUs with native bf16, else off."""
     if amp == "off":
@@ -226,9 +233,9 @@ def amp_dtype_for(amp: str, device: torch.device) -> torch.dtype | None:
         raise ConfigError(f"amp must be auto, off or bf16, got {amp!r}")
     if device.type == "cuda":
         return torch.bfloat16
-    from videomvs.models.inference import bf16_supported
+    from videomvs import cpu
 
-    return torch.bfloat16 if bf16_supported() else None
+    return torch.bfloat16 if cpu.bf16_supported() else None
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -322,6 +329,10 @@ class AdaptSettings:
     """Evenly spaced windows on which the loss is measured before and after."""
     seed: int = 0
     """Seed of the window order."""
+    time_budget: float | None = 300.0
+    """Wall-clock budget of the whole run in seconds (frames loaded, losses measured, steps): the steps stop when
+    the next one and the final loss measurement would not fit, so that the run takes about this long on any CPU
+    (480 steps fit 300 s on an AMX Xeon, about 340 on an AVX2-only EPYC; docs/adaptation.md). None = no budget."""
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
@@ -344,6 +355,8 @@ class AdaptReport:
     losses: list[float] = field(default_factory=list)
     trainable_parameters: int = 0
     amp: str = "off"
+    stopped_by_budget: bool = False
+    """The time budget ended the steps before ``settings.steps``."""
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
@@ -373,17 +386,25 @@ def recalibrate_norms(objective, frames: SceneFrames, windows: Sequence[Sequence
 
 def _train_windows(objective, frames: SceneFrames, windows: Sequence[Sequence[PlannedKeyframe]],
                    params: list[nn.Parameter], settings: AdaptSettings, progress: bool,
-                   log: Callable[[str], None]) -> list[float]:
+                   log: Callable[[str], None], deadline: float | None = None) -> tuple[list[float], bool]:
     """``settings.steps`` Adam steps, each on a random window (linear warm-up, gradient clipping); a non-finite
-    loss skips its step. Returns the loss of every step taken."""
+    loss skips its step. With a ``deadline`` (``time.perf_counter()`` value) the steps stop when the mean step time
+    says the next one would end after it. Returns the loss of every step taken, and whether the deadline stopped
+    them."""
     from tqdm import tqdm
 
     optimizer = _adam(params, settings.lr)
     rng = np.random.default_rng(settings.seed)
     losses: list[float] = []
     bar = tqdm(range(settings.steps), desc="adapt", unit="step", disable=not progress)
+    first = time.perf_counter()
     try:
         for step in bar:
+            now = time.perf_counter()
+            if deadline is not None and step > 0 and now + (now - first) / step > deadline:
+                log(f"time budget: stopping after {step} of {settings.steps} steps "
+                    f"({(now - first) / step:.2f} s per step on this CPU)")
+                return losses, True
             for group in optimizer.param_groups:
                 group["lr"] = settings.lr * min(1.0, (step + 1) / max(settings.warmup_steps, 1))
             loss, _ = window_loss(objective, frames, windows[int(rng.integers(len(windows)))], settings.loss)
@@ -400,7 +421,7 @@ def _train_windows(objective, frames: SceneFrames, windows: Sequence[Sequence[Pl
                 bar.set_postfix(loss=f"{np.mean(losses[-20:]):.4f}")
     finally:
         bar.close()
-    return losses
+    return losses, False
 
 
 def adapt_model(model, scene, settings: AdaptSettings = AdaptSettings(), *, network_size: tuple[int, int],
@@ -435,8 +456,8 @@ def adapt_model(model, scene, settings: AdaptSettings = AdaptSettings(), *, netw
     frames = load_frames(scene, sorted(needed), network_size, crop=crop)
     device = next(model.parameters()).device
     amp_dtype = amp_dtype_for(settings.amp, device)
-    layout = torch.channels_last if amp_dtype is not None and device.type == "cpu" else torch.contiguous_format
-    model.to(memory_format=layout)  # oneDNN's fast bf16 convolutions want NHWC end to end
+    layout = torch.channels_last if device.type == "cpu" else torch.contiguous_format
+    model.to(memory_format=layout)  # oneDNN's convolutions want NHWC end to end (bf16, and float32 on AVX2 too)
     objective = make_objective(model, model.network_name, amp_dtype=amp_dtype)
     model.eval()
     evaluation = evenly_spaced(windows, settings.eval_windows)
@@ -445,11 +466,15 @@ def adapt_model(model, scene, settings: AdaptSettings = AdaptSettings(), *, netw
         if settings.params == "norm":
             recalibrate_norms(objective, frames, windows[:: max(1, len(windows) // 32)], settings.loss)
         params = select_parameters(model, settings.params)
+        measured = time.perf_counter()
         loss_before, photometric_before = _mean_loss(objective, frames, evaluation, settings.loss)
+        deadline = None  # the final measurement takes as long as the first one did
+        if settings.time_budget is not None:
+            deadline = start + settings.time_budget - (time.perf_counter() - measured)
         log(f"adapting {sum(p.numel() for p in params):,} parameters ({settings.params}) on {len(needed)} frames, "
             f"{sum(len(s) for s in segments)} keyframes, {len(windows)} windows of {settings.subsequence}; "
-            f"loss before {loss_before:.4f}")
-        losses = _train_windows(objective, frames, windows, params, settings, progress, log)
+            f"precision {_amp_line(settings.amp, amp_dtype, device)}; loss before {loss_before:.4f}")
+        losses, stopped = _train_windows(objective, frames, windows, params, settings, progress, log, deadline)
     finally:
         for p, flag in zip(model.parameters(), flags):
             p.requires_grad_(flag)
@@ -461,7 +486,8 @@ def adapt_model(model, scene, settings: AdaptSettings = AdaptSettings(), *, netw
                        seconds=seconds, loss_before=loss_before, loss_after=loss_after,
                        photometric_before=photometric_before, photometric_after=photometric_after, losses=losses,
                        trainable_parameters=int(sum(p.numel() for p in params)),
-                       amp={None: "off", torch.bfloat16: "bf16"}.get(amp_dtype, str(amp_dtype)))
+                       amp={None: "off", torch.bfloat16: "bf16"}.get(amp_dtype, str(amp_dtype)),
+                       stopped_by_budget=stopped)
 
 
 def adapted_provenance(base_path: Path, base_meta: dict, scene_root: Path, settings: AdaptSettings,
@@ -627,18 +653,17 @@ class OnlineAdapter:
     the fusion state is dropped too).
 
     Args:
-        predictor: the predictor (float32 or float64: a bfloat16 predictor runs a folded copy of the network).
+        predictor: the predictor, unprepared (``float32-exact`` or ``float64``: the prepared ``float32`` and
+            ``bfloat16`` predictors run a folded copy of the network).
         settings: the settings.
     Raises:
-        ConfigError: a bfloat16 predictor, or bad settings.
+        ConfigError: a prepared (float32 / bfloat16) predictor, or bad settings.
     """
 
     def __init__(self, predictor, settings: OnlineAdaptSettings = OnlineAdaptSettings()) -> None:
-        from videomvs.models.inference import REDUCED
-
-        if predictor.dtype in REDUCED:
-            raise ConfigError("online adaptation needs --dtype float32 or float64 (bfloat16 runs a folded copy of "
-                              "the network that cannot be trained)")
+        if getattr(predictor, "precision", None) is not None and predictor.precision.prepared:
+            raise ConfigError(f"online adaptation needs the network as it is (dtype float32-exact or float64): "
+                              f"{predictor.precision.name} runs a folded copy of the network that cannot be trained")
         if settings.steps < 0 or settings.every < 1 or settings.lr <= 0 or settings.spike_factor <= 1:
             raise ConfigError("online adaptation needs steps >= 0, every >= 1, lr > 0 and spike_factor > 1")
         if not 0.0 <= settings.anchor <= 1.0:
@@ -895,8 +920,9 @@ def check_predict_adapt(cfg) -> None:
     if cfg.keyframes is not None:
         raise ConfigError("--adapt online streams the scene through the online keyframe buffer: leave --keyframes out")
     if cfg.dtype == "bfloat16":
-        raise ConfigError("--adapt online needs --dtype float32 or float64 (bfloat16 runs a folded copy of the "
-                          "network that cannot be trained); its updates use bf16 autocast where the CPU has it")
+        raise ConfigError("--adapt online needs --dtype auto, float32 or float64 (bfloat16 runs a folded copy of the "
+                          "network that cannot be trained; auto and float32 run the network as it is, float32-exact, "
+                          "with --adapt online); its updates use bf16 autocast where the CPU has it")
     if getattr(cfg, "backend", "torch") != "torch":
         raise ConfigError("--adapt online trains the PyTorch network: it needs --backend torch")
     if not cfg.adapt_lr > 0 or cfg.adapt_every < 1 or cfg.adapt_steps < 1 or cfg.adapt_warmup < 1:

@@ -28,7 +28,7 @@ from videomvs.data.scene import LAST_ROW_TOL, ORTHONORMAL_TOL
 from videomvs.errors import ConfigError, SceneError
 from videomvs.keyframes import TRACKING_LOST_LINE, KeyframeBuffer, KeyframeEvent
 from videomvs.models import FusionNet, FusionState, NetworkOutput, PairNet
-from videomvs.models.inference import REDUCED, for_inference, full_dtype, torch_dtype
+from videomvs.models.inference import Precision, for_inference, full_dtype, resolve_precision
 from videomvs.models.networks import StepHooks
 
 Interpolation = Literal["nearest", "bilinear"]
@@ -254,8 +254,13 @@ class OnlineDepthPredictor:
         n_measurement: measurement frames per keyframe (default 2).
         crop: centre-crop to the network aspect ratio before resizing (official ``perform_crop``).
         device, dtype: where the networks run; images are preprocessed in float32 (as the official) and then cast.
-            ``torch.bfloat16`` runs a copy prepared by :func:`videomvs.models.inference.for_inference` (bfloat16
-            channels-last convolutions, geometry and recurrent state in float32); pass float32 weights.
+            ``dtype`` is a ``--dtype`` name (``"auto"`` — the default: bfloat16 on CPUs with native bf16, else
+            float32 —, ``"float32"``, ``"float32-exact"``, ``"float64"``, ``"bfloat16"``;
+            :func:`videomvs.models.inference.resolve_precision`), a resolved
+            :class:`~videomvs.models.inference.Precision`, or a torch dtype (``torch.float32`` = ``"float32"``).
+            ``float32`` and ``bfloat16`` run a copy prepared by :func:`videomvs.models.inference.for_inference`
+            (BatchNorms folded, activations fused, pre-packed channels-last convolutions; in bfloat16 the geometry
+            and recurrent state stay float32); pass full-precision (float32) weights.
         buffer_size, keyframe_pose_distance, optimal_t, optimal_R, lost_after: keyframe buffer settings.
         keep_outputs: keep each step's :class:`NetworkOutput` in the returned :class:`Prediction`.
         timer: optional :class:`StageTimes` to record per-stage wall times (synchronising CUDA).
@@ -277,7 +282,7 @@ class OnlineDepthPredictor:
         n_measurement: int = 2,
         crop: bool = False,
         device: str | torch.device = "cpu",
-        dtype: torch.dtype = torch.float32,
+        dtype: str | torch.dtype | Precision = "auto",
         buffer_size: int = 30,
         keyframe_pose_distance: float = 0.1,
         optimal_t: float = 0.15,
@@ -298,12 +303,16 @@ class OnlineDepthPredictor:
             raise ValueError(f"n_measurement must be at least 1, got {n_measurement}")
         if nonfinite_pose not in ("lost", "error"):
             raise ValueError(f"nonfinite_pose must be 'lost' or 'error', got {nonfinite_pose!r}")
-        self.model = for_inference(model, dtype)
-        self.is_fusion = isinstance(model, FusionNet) or getattr(model, "network_name", None) == "fusion"
         self.device = torch.device(device)
-        self.dtype = dtype
-        self.geometry_dtype = full_dtype(dtype)
-        self.memory_format = torch.channels_last if dtype in REDUCED else torch.contiguous_format
+        self.precision = dtype if isinstance(dtype, Precision) else resolve_precision(dtype, self.device)
+        if not isinstance(model, torch.nn.Module) and self.precision.name in ("float32", "bfloat16"):
+            # a network that runs outside torch (onnxruntime graphs): nothing to prepare, it runs as exported
+            self.precision = resolve_precision("float32-exact", self.device)
+        self.model = for_inference(model, self.precision)
+        self.is_fusion = isinstance(model, FusionNet) or getattr(model, "network_name", None) == "fusion"
+        self.dtype = self.precision.dtype
+        self.geometry_dtype = full_dtype(self.dtype)
+        self.memory_format = torch.channels_last if self.precision.prepared else torch.contiguous_format
         self.image_size: tuple[int, int] = (int(image_size[0]), int(image_size[1]))
         self.network_size: tuple[int, int] = network_size
         self.crop = bool(crop)
@@ -329,7 +338,7 @@ class OnlineDepthPredictor:
         network: Literal["fusion", "pair"] | None = None,
         *,
         device: str | torch.device = "cpu",
-        dtype: str | torch.dtype = "float32",
+        dtype: str | torch.dtype | Precision = "auto",
         measurement_frames: int = 2,
         network_size: tuple[int, int] | None = None,
         crop: bool = False,
@@ -350,8 +359,10 @@ class OnlineDepthPredictor:
             weights: a ``.safetensors`` weights file; default: the bundled weights of ``network``.
             network: ``"fusion"`` or ``"pair"``; default: the one stored in ``weights``, else fusion.
             device: ``"cpu"`` or ``"cuda"``.
-            dtype: network precision, ``"float32"`` (default), ``"float64"``, ``"bfloat16"`` or a ``torch.dtype``
-                (as ``predict --dtype``).
+            dtype: network precision as ``predict --dtype``: ``"auto"`` (default: bfloat16 on CPUs with native
+                bf16, else float32), ``"float32"``, ``"float32-exact"``, ``"float64"``, ``"bfloat16"``, a
+                :class:`~videomvs.models.inference.Precision` or a ``torch.dtype``; the choice is
+                :attr:`precision`.
             measurement_frames: measurement frames per keyframe (``predict --measurement-frames``).
             network_size: (width, height) network input; default: the size stored in the weights (160×128 for
                 the bundled weights), else 320×256 (``predict --size``).
@@ -371,15 +382,14 @@ class OnlineDepthPredictor:
         """
         from videomvs.weights import load_weights, network_input_size, resolve_weights
 
-        if isinstance(dtype, str):
-            dtype = torch_dtype(dtype)
         if torch.device(device).type == "cuda" and not torch.cuda.is_available():
             raise ConfigError("device 'cuda' was requested but torch sees no CUDA device")
+        precision = dtype if isinstance(dtype, Precision) else resolve_precision(dtype, device)
         path, _, meta = resolve_weights(weights, network)
         size = network_input_size(meta) if network_size is None else network_size
-        model = load_weights(path, device=device, dtype=full_dtype(dtype))
+        model = load_weights(path, device=device, dtype=full_dtype(precision.dtype))
         return cls(model, K_33, image_size, network_size=size, n_measurement=measurement_frames, crop=crop,
-                   device=device, dtype=dtype, nonfinite_pose=nonfinite_pose, **options)
+                   device=device, dtype=precision, nonfinite_pose=nonfinite_pose, **options)
 
     # ------------------------------------------------------------------------------------------------------
     @property

@@ -282,6 +282,8 @@ class SuiteOptions:
     crop: bool = False
     device: str = "cpu"
     dtype: str = "float32"
+    """A resolved ``--dtype`` (``float32``, ``float32-exact``, ``float64``, ``bfloat16``; the command resolves
+    ``auto``), part of the cache key."""
     max_frames: int | None = None
     min_depth: float = 0.5
     max_depth: float | None = None
@@ -436,14 +438,12 @@ def plan_scene(root: Path, ref: SceneRef, setting: Setting, options: SuiteOption
 
 def predict_plan(model, plan: ScenePlan, options: SuiteOptions) -> ScenePredictions:
     """Run the online predictor over a planned scene (a fresh predictor: no state carries across scenes)."""
-    from videomvs.models.inference import torch_dtype
     from videomvs.online import OnlineDepthPredictor, predict_scene
 
     scene = plan.scene
-    dtype = torch_dtype(options.dtype)
     predictor = OnlineDepthPredictor(
         model, scene.K, scene.image_size, network_size=options.network_size, n_measurement=plan.setting.n_measurement,
-        crop=options.crop, device=options.device, dtype=dtype,
+        crop=options.crop, device=options.device, dtype=options.dtype,
     )
     preds = list(predict_scene(predictor, scene, index_lines=plan.index_lines, max_frames=options.max_frames,
                                progress=options.progress))

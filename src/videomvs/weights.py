@@ -160,7 +160,8 @@ def load_weights(
         device, dtype: where and in which floating dtype to put the model (default float32).
 
     Returns:
-        The :class:`PairNet` or :class:`FusionNet`, with the decoded metadata as ``model.weights_metadata``.
+        The :class:`PairNet` or :class:`FusionNet`, with the decoded metadata as ``model.weights_metadata`` and
+        the file as ``model.weights_path``.
     """
     import torch
     from safetensors.torch import load_file
@@ -179,6 +180,7 @@ def load_weights(
     model = build_network(meta["network"], **arch.to_dict())
     load_state_dict_strict(model, load_file(str(path)), str(path))
     model.weights_metadata = meta  # type: ignore[attr-defined]
+    model.weights_path = str(path)  # type: ignore[attr-defined]  (named by later errors about the weights)
     return model.to(device=device, dtype=dtype).eval()
 
 

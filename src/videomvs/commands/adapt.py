@@ -36,8 +36,13 @@ class AdaptConfig:
     network: Literal["fusion", "pair"] | None = None
     """Network; default: the one stored in --weights, else fusion."""
     steps: int = 480
-    """Adam steps (one window of --subsequence consecutive keyframes each). 480 fits the 373-frame HoloLens scene in
-    5 minutes on a 2-core CPU (docs/adaptation.md)."""
+    """Adam steps at most (one window of --subsequence consecutive keyframes each); --time-budget may stop them
+    earlier. 480 fit the 373-frame HoloLens scene in 5 minutes on a 2-core AMX Xeon (bf16); on a 2-core AVX2-only
+    EPYC (float32) about 340 fit (docs/adaptation.md)."""
+    time_budget: float | None = 300.0
+    """Wall-clock budget of the run in seconds (frames loaded, losses measured and steps): the steps stop when the
+    next one and the final loss measurement would not fit, whatever the CPU; the log and the provenance say so.
+    Pass a large value for exactly --steps steps."""
     lr: float = 5e-5
     """Adam learning rate (after a 10-step linear warm-up)."""
     params: Literal["all", "decoder-cell", "norm"] = "all"
@@ -54,8 +59,9 @@ class AdaptConfig:
     scales: int = 1
     """Decoder output scales used by the photometric loss (1 = full resolution only, 5 = all)."""
     amp: Literal["auto", "off", "bf16"] = "auto"
-    """Autocast of the convolutions: bf16 (the fast CPU path of train --amp bf16), off, or auto (bf16 where the CPU
-    has AMX/AVX512-BF16, and on CUDA)."""
+    """The precision of the steps (what --dtype is for predict): auto = bf16 autocast where the CPU has native bf16
+    (AMX-BF16 / AVX512-BF16) and on CUDA, float32 channels-last elsewhere (AVX2-only CPUs); the choice is printed.
+    bf16 on a CPU without native bf16 is emulated and several times slower."""
     size: str | None = None
     """Network input WIDTHxHEIGHT; default: the size stored in the weights (as predict)."""
     crop: bool = False
@@ -100,6 +106,8 @@ def run(cfg: AdaptConfig) -> int:
         raise ConfigError("--steps, --subsequence and --measurement-frames must be at least 1")
     if not cfg.lr > 0:
         raise ConfigError(f"--lr must be positive, got {cfg.lr}")
+    if cfg.time_budget is not None and not cfg.time_budget > 0:
+        raise ConfigError(f"--time-budget must be a positive number of seconds, got {cfg.time_budget}")
     if cfg.max_frames is not None and cfg.max_frames < 2:
         raise ConfigError(f"--max-frames must be at least 2, got {cfg.max_frames}")
     try:
@@ -121,7 +129,8 @@ def run(cfg: AdaptConfig) -> int:
         model = load_weights(weights_path, device=cfg.device)
         print(f"weights: {describe_weights(weights_path, meta)}")
         settings = AdaptSettings(steps=cfg.steps, lr=cfg.lr, params=cfg.params, subsequence=cfg.subsequence,
-                                 measurement_frames=cfg.measurement_frames, loss=loss, amp=cfg.amp, seed=cfg.seed)
+                                 measurement_frames=cfg.measurement_frames, loss=loss, amp=cfg.amp, seed=cfg.seed,
+                                 time_budget=cfg.time_budget)
         report = adapt_model(model, scene, settings, network_size=size, crop=cfg.crop, progress=cfg.progress)
         provenance = adapted_provenance(weights_path, meta, cfg.scene, settings, report, size)
         save_weights(model, tmp, provenance=provenance)

@@ -54,10 +54,13 @@ class BenchConfig:
     """Measurement frames per keyframe."""
     device: Literal["cpu", "cuda"] = "cpu"
     """Where to run."""
-    dtype: Literal["float32", "float64", "bfloat16", "float16"] | None = None
-    """Network precision. Default: float32 and bfloat16 side by side, run interleaved keyframe by keyframe so that
-    both see the same machine load (with --json: float32). With --backend onnxruntime: the graphs' precision,
-    float32 or float16 (default: torch float32, onnxruntime float32 and float16 side by side)."""
+    dtype: Literal["auto", "float32", "float32-exact", "float64", "bfloat16", "float16"] | None = None
+    """Network precision, as ``videomvs predict --dtype`` (auto: bfloat16 on CPUs with native bf16, float32
+    elsewhere). Default: what auto picks, side by side with what it was chosen over — float32 and bfloat16 on CPUs
+    with native bf16, float32-exact (the unprepared network) and float32 elsewhere — run interleaved keyframe by
+    keyframe so that both see the same machine load (with --json: what auto picks). The CPU is named on the first
+    line. With --backend onnxruntime: the graphs' precision, float32 or float16 (default: torch float32,
+    onnxruntime float32 and float16 side by side)."""
     weights: Path | None = None
     """Weights to load (default: the paper architecture with random weights; speed does not depend on values)."""
     keyframes: int = 20
@@ -99,13 +102,14 @@ def _stream(width: int, height: int, total: int):
 
 def run(cfg: BenchConfig) -> int:
     import contextlib
+    import sys
 
     import numpy as np
     import torch
 
     from videomvs.commands.predict import parse_size
     from videomvs.models import build_network
-    from videomvs.models.inference import full_dtype, torch_dtype
+    from videomvs.models.inference import full_dtype, resolve_precision, torch_dtype
     from videomvs.online import OnlineDepthPredictor, StageTimes
     from videomvs.weights import default_input_size, load_weights, resolve_weights
 
@@ -122,6 +126,10 @@ def run(cfg: BenchConfig) -> int:
     width, height = parse_size(cfg.size or default_input_size(meta))  # the weights' size, as `videomvs predict`
     columns = _columns(cfg, onnx_manifest)
     torch_columns = [c for c in columns if c.backend == "torch"]
+    for column in torch_columns:
+        warning = resolve_precision(column.dtype, cfg.device).warning
+        if warning:
+            print(warning, file=sys.stderr)
     base = None  # the torch network (also what graphs are exported from when --onnx is not given)
     if cfg.weights is not None and (torch_columns or onnx_manifest is None):
         # float32 for float32/bfloat16 (bf16 is prepared from float32 weights), float64 for --dtype float64
@@ -135,7 +143,7 @@ def run(cfg: BenchConfig) -> int:
     predictors = {
         c.label: OnlineDepthPredictor(base, K, (width, height), network_size=(width, height),
                                       n_measurement=cfg.measurement_frames, device=cfg.device,
-                                      dtype=torch_dtype(c.dtype), timer=timers[c.label])
+                                      dtype=c.dtype, timer=timers[c.label])
         for c in torch_columns
     }
     with contextlib.ExitStack() as stack:
@@ -143,7 +151,7 @@ def run(cfg: BenchConfig) -> int:
             network = _onnx_network(cfg, base, (width, height), column, stack)
             predictors[column.label] = OnlineDepthPredictor(network, K, (width, height), network_size=(width, height),
                                                             n_measurement=cfg.measurement_frames,
-                                                            timer=timers[column.label])
+                                                            dtype="float32-exact", timer=timers[column.label])
         return _measure(cfg, columns, predictors, timers, width, height)
 
 
@@ -167,7 +175,15 @@ def _columns(cfg: BenchConfig, manifest) -> list[Column]:
             raise ConfigError("--dtype float16 is for --backend onnxruntime (the torch backend runs bfloat16)")
         if cfg.cost_volume is not None:
             raise ConfigError("--cost-volume is for --backend onnxruntime (the torch backend runs the fused kernel)")
-        dtypes = [cfg.dtype] if cfg.dtype is not None else (["float32"] if cfg.json else ["float32", "bfloat16"])
+        from videomvs.models.inference import resolve_precision
+
+        auto = resolve_precision("auto", cfg.device).name
+        if cfg.dtype is not None:
+            dtypes = [resolve_precision(cfg.dtype, cfg.device).name]
+        elif cfg.json:
+            dtypes = [auto]
+        else:
+            dtypes = ["float32", "bfloat16"] if auto == "bfloat16" else ["float32-exact", "float32"]
         return [Column(dtype, "torch", dtype) for dtype in dtypes]
     if cfg.device != "cpu":
         raise ConfigError("--backend onnxruntime times onnxruntime's CPU provider: leave --device out")
@@ -271,6 +287,8 @@ def _result(cfg: BenchConfig, column: Column, width: int, height: int, timer, en
     import numpy as np
     import torch
 
+    from videomvs import cpu
+
     result = {
         "network": cfg.network,
         "size": [width, height],
@@ -284,6 +302,7 @@ def _result(cfg: BenchConfig, column: Column, width: int, height: int, timer, en
         "stages_ms": {stage: 1000.0 * float(np.median(timer.totals[stage])) for stage in STAGES
                       if stage in timer.totals},
         "peak_rss_mb": _peak_rss_mb(),
+        "cpu": cpu.cpu_capabilities().describe(),
     }
     if column.layout is not None:
         result["cost_volume"] = column.layout
@@ -294,8 +313,11 @@ def _result(cfg: BenchConfig, column: Column, width: int, height: int, timer, en
 
 def _print_table(cfg: BenchConfig, width: int, height: int, results: dict[str, dict]) -> None:
     """Print the stage medians and end to end of every column (``results``: label → :func:`_result`)."""
+    from videomvs import cpu
+
     first = next(iter(results.values()))
     names = list(results)
+    print(f"CPU: {cpu.cpu_capabilities().describe()}")
     print(f"{cfg.network}net {width}x{height} on {cfg.device} ({first['threads']} threads), "
           f"{cfg.measurement_frames} measurement frames, median over {first['keyframes']} keyframes (ms):")
     cell_width = max([12] + [len(name) + 2 for name in names])

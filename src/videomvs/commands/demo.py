@@ -43,6 +43,9 @@ class DemoConfig:
     """Network to run."""
     weights: Path | None = None
     """Weights file (default: the bundled weights of --network)."""
+    dtype: Literal["auto", "float32", "float32-exact", "float64", "bfloat16"] = "auto"
+    """Network precision, as ``videomvs predict --dtype`` (auto: bfloat16 on CPUs with native bf16, float32
+    elsewhere; printed and stored in prediction/config.json)."""
     cache_dir: Path | None = None
     """Where generated scenes are cached (default: $XDG_CACHE_HOME/videomvs)."""
     strips: int = 4
@@ -114,7 +117,7 @@ def run(cfg: DemoConfig) -> int:
     pred_dir = out / "prediction"
     run_predict(PredictConfig(
         scene=scene_dir, out=pred_dir, weights=cfg.weights, network=cfg.network, size=cfg.network_size,
-        threads=cfg.threads,
+        dtype=cfg.dtype, threads=cfg.threads,
         rerun=(out / "recording.rrd") if cfg.rerun else None, rerun_recording_id=recording_id, progress=cfg.progress,
         overwrite=cfg.overwrite,
     ))

@@ -49,9 +49,9 @@ class EvaluateSuiteConfig:
     """Centre-crop images to the network aspect ratio before resizing."""
     device: Literal["cpu", "cuda"] = "cpu"
     """Where the networks run."""
-    dtype: Literal["float32", "float64", "bfloat16"] = "float32"
-    """Network precision: float32 / float64 (networks and geometry), or bfloat16 (convolutions in bfloat16
-    channels-last, geometry and recurrent state in float32; see ``videomvs predict --help``)."""
+    dtype: Literal["auto", "float32", "float32-exact", "float64", "bfloat16"] = "auto"
+    """Network precision, as ``videomvs predict --dtype`` (auto: bfloat16 on CPUs with native bf16, float32
+    elsewhere; the resolved precision is printed and is part of the prediction cache's key)."""
     min_depth: float = 0.5
     """Ignore ground truth nearer than this (metres), 0.5 as the official evaluation."""
     max_depth: Annotated[float | None, tyro.conf.arg(metavar="X")] = None
@@ -68,8 +68,9 @@ class EvaluateSuiteConfig:
 
 
 def run(cfg: EvaluateSuiteConfig) -> int:
-    from videomvs.commands.predict import parse_size
+    from videomvs.commands.predict import announce_precision, parse_size
     from videomvs.errors import ConfigError
+    from videomvs.models.inference import resolve_precision
     from videomvs.suite import Setting, SuiteOptions, run_suite
     from videomvs.weights import default_input_size, describe_weights, resolve_weights
 
@@ -97,8 +98,10 @@ def run(cfg: EvaluateSuiteConfig) -> int:
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     print(f"weights: {describe_weights(weights_path, meta)}")
+    precision = resolve_precision(cfg.dtype, cfg.device)
+    announce_precision(precision)
     options = SuiteOptions(
-        network_size=size, crop=cfg.crop, device=cfg.device, dtype=cfg.dtype, max_frames=cfg.max_frames,
+        network_size=size, crop=cfg.crop, device=cfg.device, dtype=precision.name, max_frames=cfg.max_frames,
         min_depth=cfg.min_depth, max_depth=cfg.max_depth, score_at=cfg.score_at, recompute=cfg.recompute,
         progress=cfg.progress,
     )

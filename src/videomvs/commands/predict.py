@@ -46,10 +46,14 @@ class PredictConfig:
     """Official keyframe index file: predict exactly its lines (bulk mode) instead of the online buffer."""
     device: Literal["cpu", "cuda"] = "cpu"
     """Where the networks run."""
-    dtype: Literal["float32", "float64", "bfloat16"] = "float32"
-    """Network precision (images are preprocessed in float32, as the official). float32 and float64 run networks
-    and geometry in that precision; bfloat16 runs the convolutions in bfloat16 channels-last (several times faster
-    on CPUs with AMX/AVX512-BF16) and the geometry and recurrent state in float32."""
+    dtype: Literal["auto", "float32", "float32-exact", "float64", "bfloat16"] = "auto"
+    """Network precision (images are preprocessed in float32, as the official). auto: bfloat16 on CPUs with native
+    bf16 (AMX-BF16 / AVX512-BF16), float32 elsewhere (AVX2-only CPUs such as AMD Zen 3, and CUDA); the choice is
+    printed and stored in config.json. float32: BatchNorms folded, activations fused, weights pre-packed,
+    channels-last (the official outputs to float32 rounding); float32-exact: the network as it is (what --adapt
+    online uses); float64: networks and geometry in float64; bfloat16: the convolutions in bfloat16 channels-last
+    (several times faster on CPUs with AMX/AVX512-BF16; emulated and slower than float32 elsewhere, with a
+    warning), the geometry and recurrent state in float32 (docs/speed.md)."""
     size: str | None = None
     """Network input WIDTHxHEIGHT (multiples of 32). Default: the input size stored in the weights' provenance
     (``input_size``, e.g. the small bundled models' 160x128), else 320x256 (the paper's)."""
@@ -156,7 +160,7 @@ def _predict_into(cfg: PredictConfig, folder: Path, rerun_path: Path | None) -> 
 
     from videomvs.data.scene import load_scene
     from videomvs.errors import SceneError
-    from videomvs.models.inference import full_dtype, torch_dtype
+    from videomvs.models.inference import full_dtype, precision_record, resolve_precision
     from videomvs.online import OnlineDepthPredictor, parse_index_lines, predict_scene
     from videomvs.weights import load_weights
 
@@ -174,17 +178,18 @@ def _predict_into(cfg: PredictConfig, folder: Path, rerun_path: Path | None) -> 
         torch.set_num_threads(cfg.threads)
 
     # model
-    dtype = torch_dtype(cfg.dtype)
+    precision = resolve_precision(_predict_dtype(cfg), cfg.device)
     if cfg.backend == "onnxruntime":
         model, weights_path, network, meta, size = _onnx_network(cfg)
     else:
         weights_path, network, meta = resolve_weights(cfg.weights, cfg.network)
         size = parse_size(cfg.size or default_input_size(meta))
-        model = load_weights(weights_path, device=cfg.device, dtype=full_dtype(dtype))
+        model = load_weights(weights_path, device=cfg.device, dtype=full_dtype(precision.dtype))
         print(f"weights: {describe_weights(weights_path, meta)}")
+        announce_precision(precision)
     predictor = OnlineDepthPredictor(
         model, scene.K, scene.image_size, network_size=size, n_measurement=cfg.measurement_frames, crop=cfg.crop,
-        device=cfg.device, dtype=dtype,
+        device=cfg.device, dtype=precision,
     )
     stepper = predictor  # what predict_scene streams through (with --adapt online, an adapting wrapper)
     if cfg.adapt == "online":
@@ -229,6 +234,8 @@ def _predict_into(cfg: PredictConfig, folder: Path, rerun_path: Path | None) -> 
         resolved = {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()}
         resolved.update({"weights_resolved": str(weights_path), "network_resolved": network, "size_wh": list(size),
                          "weights_metadata": {"arch": meta["arch"], "provenance": meta["provenance"]}})
+        if cfg.backend == "torch":
+            resolved["precision"] = precision_record(precision)
         if cfg.backend == "onnxruntime":
             resolved["onnx_manifest"] = {k: v for k, v in model.manifest.to_dict().items() if k != "graphs"}
         if stepper is not predictor:
@@ -254,6 +261,24 @@ def _predict_into(cfg: PredictConfig, folder: Path, rerun_path: Path | None) -> 
     return {"keyframes": writer.count, "metrics": metrics is not None}
 
 
+def _predict_dtype(cfg: PredictConfig) -> str:
+    """The ``--dtype`` to resolve: with ``--adapt online`` the unprepared float32 network (``auto`` / ``float32`` →
+    ``float32-exact``: the adapter trains the predictor's network in place); with ``--backend onnxruntime``
+    ``float32-exact`` (the graphs run as exported, there is no torch network to prepare)."""
+    if cfg.backend == "onnxruntime" or (cfg.adapt == "online" and cfg.dtype in ("auto", "float32")):
+        return "float32-exact"
+    return cfg.dtype
+
+
+def announce_precision(precision) -> None:
+    """Print the resolved precision once (``precision: float32 (auto: …)``) and its warning, if any, on stderr."""
+    import sys
+
+    print(f"precision: {precision.name} ({precision.reason})")
+    if precision.warning:
+        print(precision.warning, file=sys.stderr)
+
+
 def _check_onnx_options(cfg: PredictConfig) -> None:
     """``--backend onnxruntime``: onnxruntime installed, the folder's manifest readable, and the options fitting the
     graphs (network, size, measurement frames, weights) — checked before any output exists."""
@@ -263,7 +288,7 @@ def _check_onnx_options(cfg: PredictConfig) -> None:
 
     if cfg.onnx is None:
         raise ConfigError("--backend onnxruntime needs --onnx DIR (a folder written by `videomvs export-onnx`)")
-    if cfg.dtype != "float32":
+    if cfg.dtype not in ("auto", "float32"):
         raise ConfigError(f"--dtype {cfg.dtype} is for the torch backend: the onnxruntime backend runs the graphs "
                           "in the precision they were exported in (videomvs export-onnx --dtype); leave --dtype out")
     if cfg.device != "cpu":

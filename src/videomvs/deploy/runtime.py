@@ -394,5 +394,6 @@ def onnx_predictor(
     if m is None:
         m = network.manifest.measurement_frames or DEFAULT_MEASUREMENT_FRAMES
     check_run_options(network.manifest, Path(folder), measurement_frames=m)
+    options.setdefault("dtype", "float32-exact")  # the graphs run as exported; no torch network to prepare
     return OnlineDepthPredictor(network, K_33, image_size, network_size=network.manifest.network_size,
                                 n_measurement=m, **options)

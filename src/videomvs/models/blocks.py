@@ -32,10 +32,13 @@ def is_channels_last(t: torch.Tensor) -> bool:
 
 
 def cat_channels(tensors: list[torch.Tensor]) -> torch.Tensor:
-    """``torch.cat(tensors, dim=1)`` of (B, C_i, H, W) maps; channels-last inputs are concatenated as NHWC along the
-    last dimension (same values, measured 0.7 ms instead of 3.1 ms for a 32 + 1 + 3-channel bfloat16 map at
-    320×256, where torch's channel-dimension cat takes a slow strided path)."""
+    """``torch.cat(tensors, dim=1)`` of (B, C_i, H, W) maps; channels-last inputs are concatenated as (B·H·W, C_i)
+    matrices along their columns (same values; torch's channel-dimension cat takes a slow strided path: 3.1 ms
+    instead of 0.7 ms for a 32 + 1 + 3-channel bfloat16 map at 320×256 on an AMX Xeon, and for float32 on an AVX2
+    EPYC, one thread, 3.6 ms as an NHWC cat along the last dimension against 1.0 ms as matrices)."""
     if any(is_channels_last(t) for t in tensors) and all(t.is_contiguous(memory_format=torch.channels_last)
                                                            for t in tensors):
-        return torch.cat([t.permute(0, 2, 3, 1) for t in tensors], dim=-1).permute(0, 3, 1, 2)
+        b, _, h, w = tensors[0].shape
+        rows = torch.cat([t.permute(0, 2, 3, 1).reshape(b * h * w, t.shape[1]) for t in tensors], dim=1)
+        return rows.view(b, h, w, rows.shape[1]).permute(0, 3, 1, 2)
     return torch.cat(tensors, dim=1)

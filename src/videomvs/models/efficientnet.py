@@ -126,6 +126,10 @@ class MBConvBlock(nn.Module):
     identity skip when the stride is 1 and the channels match. Submodule names are lukemelas' without the
     leading underscore (``expand_conv``, ``bn0``, ``depthwise_conv``, ``bn1``, ``project_conv``, ``bn2``)."""
 
+    FOLD_CHAINS = (("expand_conv", "bn0", "act"), ("depthwise_conv", "bn1", "act"), ("project_conv", "bn2", None))
+    """(convolution, BatchNorm, activation) applied in sequence by ``forward``: what inference folds and fuses
+    (:func:`videomvs.models.inference.fold_batchnorms`)."""
+
     def __init__(self, in_ch: int, out_ch: int, kernel_size: int, stride: int, expand: int) -> None:
         super().__init__()
         mid = in_ch * expand
@@ -155,6 +159,8 @@ class EfficientNetLite0Features(nn.Module):
     """
 
     out_channels = (16, 24, 40, 112, 320)
+    FOLD_CHAINS = (("conv_stem", "bn0", "act"),)
+    """The stem's convolution, BatchNorm and activation (:func:`videomvs.models.inference.fold_batchnorms`)."""
 
     def __init__(self) -> None:
         super().__init__()

@@ -186,13 +186,14 @@ def resolve_amp(amp: str, device: torch.device) -> tuple[torch.dtype | None, boo
     """(autocast dtype or None, whether a loss scaler is needed) for ``--amp``.
 
     ``auto``: bf16 on CUDA (fp16 + loss scaling where bf16 is unsupported); on the CPU bf16 when the CPU has native
-    bf16 instructions (AMX-BF16 / AVX512-BF16, :func:`videomvs.models.inference.bf16_supported`), else off."""
+    bf16 instructions (AMX-BF16 / AVX512-BF16, :func:`videomvs.cpu.bf16_supported`, the one capability probe),
+    else off."""
     if amp == "off":
         return None, False
     if amp == "auto" and device.type != "cuda":
-        from videomvs.models.inference import bf16_supported
+        from videomvs import cpu
 
-        return (torch.bfloat16, False) if bf16_supported() else (None, False)
+        return (torch.bfloat16, False) if cpu.bf16_supported() else (None, False)
     if amp == "auto":
         return (torch.bfloat16, False) if torch.cuda.is_bf16_supported() else (torch.float16, True)
     if amp == "bf16":
@@ -201,14 +202,11 @@ def resolve_amp(amp: str, device: torch.device) -> tuple[torch.dtype | None, boo
 
 
 def _amp_text(amp: str, amp_dtype: torch.dtype | None, device: torch.device) -> str:
-    """How the run's precision was chosen, for the log."""
-    name = {torch.bfloat16: "bf16", torch.float16: "fp16"}.get(amp_dtype, "off") if amp_dtype is not None else "off"
-    if amp != "auto":
-        return f"{name} (--amp {amp})"
-    if device.type == "cpu":
-        why = "this CPU has AMX/AVX512-BF16" if amp_dtype is not None else "this CPU has no native bf16"
-        return f"{name} (--amp auto: {why}; --amp off for float32)"
-    return f"{name} (--amp auto)"
+    """How the run's precision was chosen, for the log (:func:`videomvs.cpu.amp_text`)."""
+    from videomvs import cpu
+
+    chosen = {torch.bfloat16: "bf16", torch.float16: "fp16"}.get(amp_dtype, "off") if amp_dtype is not None else "off"
+    return cpu.amp_text(amp, chosen, device.type)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -884,7 +882,7 @@ def _train(cfg: AnyTrainConfig, resuming: bool, run: Path, dist_info: DistInfo) 
     model = build_model(cfg)
     state, notes = restore(cfg, run, resuming, model, stages)
     model.to(device)
-    if amp_dtype is not None and device.type == "cpu":  # oneDNN's fast bf16 convolutions want NHWC end to end
+    if device.type == "cpu":  # oneDNN's convolutions want NHWC end to end (bf16; float32 too: 11 % on AVX2)
         model.to(memory_format=torch.channels_last)
     _barrier(dist_info)
     if dist_info.is_main:
