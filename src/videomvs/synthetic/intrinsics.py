@@ -14,6 +14,8 @@ from videomvs.errors import ConfigError
 
 #: Horizontal field of view range (degrees) of the cameras that the generator draws from.
 HFOV_RANGE_DEG: tuple[float, float] = (55.0, 70.0)
+#: The wider range of the ``wide_fov`` world option: phones, Kinect and HoloLens (50–90° horizontal).
+WIDE_HFOV_RANGE_DEG: tuple[float, float] = (50.0, 90.0)
 
 
 def intrinsics_from_fov(
@@ -44,7 +46,8 @@ def intrinsics_from_fov(
 
 
 def sample_intrinsics(
-    rng: np.random.Generator, width: int, height: int, hfov_deg: float | None = None
+    rng: np.random.Generator, width: int, height: int, hfov_deg: float | None = None,
+    fov_range_deg: tuple[float, float] = HFOV_RANGE_DEG,
 ) -> np.ndarray:
     """Draw phone-like intrinsics: hfov in :data:`HFOV_RANGE_DEG` (unless given), near-square pixels, principal
     point within ±1.5 % of the image size from the centre.
@@ -53,10 +56,12 @@ def sample_intrinsics(
         rng: random generator (consumed identically whether or not ``hfov_deg`` is given).
         width, height: image size in pixels.
         hfov_deg: fixed horizontal field of view in degrees, or None to draw it.
+        fov_range_deg: range the field of view is drawn from (default :data:`HFOV_RANGE_DEG`; the world option
+            ``wide_fov`` passes :data:`WIDE_HFOV_RANGE_DEG`).
     Returns:
         (3, 3) float64 ``K``.
     """
-    drawn_fov = rng.uniform(*HFOV_RANGE_DEG)
+    drawn_fov = rng.uniform(*fov_range_deg)
     aspect = 1.0 + rng.uniform(-0.004, 0.004)
     offset = (rng.uniform(-0.015, 0.015) * width, rng.uniform(-0.015, 0.015) * height)
     return intrinsics_from_fov(width, height, drawn_fov if hfov_deg is None else hfov_deg, aspect=aspect,

@@ -24,11 +24,16 @@ class SurfaceMaterial:
         color: linear RGB multiplier in [0, 1] (the MTL ``Kd``; white for a plain photo texture).
         texture: index into :attr:`MeshWorld.textures`, or -1 for a plain colour.
         emissive: shown as is, without lighting (views outside windows, lamp shades, screens).
+        specular: strength of a Blinn-Phong highlight added for every light (0 = matte, the default; the
+            ``glossy`` world option sets it, :mod:`videomvs.synthetic.surfaces`).
+        shininess: the highlight's exponent (larger = smaller, sharper highlights).
     """
 
     color: Vec3
     texture: int = -1
     emissive: bool = False
+    specular: float = 0.0
+    shininess: float = 40.0
 
 
 @dataclass

@@ -335,9 +335,23 @@ def _bilinear(texels, decode, off, w, h, u, v):  # pragma: no cover - compiled
     return r, g, b
 
 
+@numba.njit(inline="always")
+def _highlight(light, lx, ly, lz, dx, dy, dz, ray_len, nx, ny, nz, shininess):  # pragma: no cover - compiled
+    """Blinn-Phong factor ``max(n·ĥ, 0)^shininess`` (ĥ: half vector of the light and the view) times the light's
+    distance falloff (point lights: ``1 / (1 + d²/falloff²)``; (lx, ly, lz) towards the light, unnormalised)."""
+    d2 = lx * lx + ly * ly + lz * lz
+    inv = 1.0 / math.sqrt(max(d2, 1e-24))
+    att = 1.0 / (1.0 + d2 * light[4]) if light[0] == _KIND_POINT else 1.0
+    hx, hy, hz = lx * inv - dx / ray_len, ly * inv - dy / ray_len, lz * inv - dz / ray_len
+    hn = math.sqrt(hx * hx + hy * hy + hz * hz)
+    if hn < 1e-12:
+        return 0.0
+    return max((nx * hx + ny * hy + nz * hz) / hn, 0.0) ** shininess * att
+
+
 @numba.njit(cache=True, nogil=True, parallel=True)
 def _shade_kernel(width, rays, ray_len, t_hit, prim, bary, ng, inv_focal,
-                  tri_attr, tri_info, mat_color, mat_emissive, mat_slot,
+                  tri_attr, tri_info, mat_color, mat_emissive, mat_slot, mat_spec,
                   lvl_off, lvl_w, lvl_h, n_levels, texels, decode,
                   lights, light_rgb, ambient, background, keep,
                   depth, obj, image, pos, gnrm, albedo, contrib):  # pragma: no cover - compiled
@@ -408,8 +422,10 @@ def _shade_kernel(width, rays, ray_len, t_hit, prim, bary, ng, inv_focal,
                     for k in range(n_lights):
                         contrib[k, i] = 0.0
                 continue
-            # irradiance: ambient + Lambertian point / directional lights
+            # irradiance: ambient + Lambertian point / directional lights (+ a Blinn-Phong highlight: sr, sg, sb)
             er, eg, eb = ambient[0], ambient[1], ambient[2]
+            ks = mat_spec[mat, 0]
+            sr, sg, sb = 0.0, 0.0, 0.0
             for k in range(n_lights):
                 if lights[k, 0] == _KIND_POINT:
                     lx, ly, lz = lights[k, 1] - px, lights[k, 2] - py, lights[k, 3] - pz
@@ -424,11 +440,21 @@ def _shade_kernel(width, rays, ray_len, t_hit, prim, bary, ng, inv_focal,
                 er += light_rgb[k, 0] * c
                 eg += light_rgb[k, 1] * c
                 eb += light_rgb[k, 2] * c
+                if ks > 0.0 and c > 0.0:
+                    h = _highlight(lights[k], lx, ly, lz, dx, dy, dz, ray_len[i], nx, ny, nz, mat_spec[mat, 1])
+                    sr += ks * h * light_rgb[k, 0]
+                    sg += ks * h * light_rgb[k, 1]
+                    sb += ks * h * light_rgb[k, 2]
                 if keep:
                     contrib[k, i] = c
-            image[i, 0] = math.sqrt(max(ar * er, 0.0))
-            image[i, 1] = math.sqrt(max(ag * eg, 0.0))
-            image[i, 2] = math.sqrt(max(ab * eb, 0.0))
+            if ks > 0.0:
+                image[i, 0] = math.sqrt(max(ar * er + sr, 0.0))
+                image[i, 1] = math.sqrt(max(ag * eg + sg, 0.0))
+                image[i, 2] = math.sqrt(max(ab * eb + sb, 0.0))
+            else:
+                image[i, 0] = math.sqrt(max(ar * er, 0.0))
+                image[i, 1] = math.sqrt(max(ag * eg, 0.0))
+                image[i, 2] = math.sqrt(max(ab * eb, 0.0))
 
 
 @numba.njit(cache=True, nogil=True, parallel=True)
@@ -532,6 +558,7 @@ class MeshRenderer:
         self._mat_color = np.array([m.color for m in world.materials], dtype=np.float64).reshape(-1, 3)
         self._mat_emissive = np.array([m.emissive for m in world.materials], dtype=np.bool_)
         self._mat_slot = np.array([m.texture if m.texture >= 0 else white for m in world.materials], np.int64)
+        self._mat_spec = np.array([(m.specular, m.shininess) for m in world.materials], np.float64).reshape(-1, 2)
         self._decode = np.square(np.arange(256, dtype=np.float64) / 255.0)
         self._lights, self._light_rgb = _light_table(world.lights)
         self._ambient = np.asarray(world.ambient, dtype=np.float64).reshape(3)
@@ -621,7 +648,8 @@ class MeshRenderer:
             _shade_kernel(self.width, rays, self._ray_len, hit["t_hit"].numpy(),
                           hit["primitive_ids"].numpy().view(np.int32), hit["primitive_uvs"].numpy(),
                           hit["primitive_normals"].numpy(), self._inv_focal, self._mesh.attributes_tc,
-                          self._mesh.info_t2, self._mat_color, self._mat_emissive, self._mat_slot, tx.offset,
+                          self._mesh.info_t2, self._mat_color, self._mat_emissive, self._mat_slot, self._mat_spec,
+                          tx.offset,
                           tx.width, tx.height, tx.levels, tx.texels_n, self._decode, self._lights, self._light_rgb,
                           self._ambient, self.background, keep, depth, obj, image, pos, gnrm, albedo, contrib)
         shadow_s = self._shadows(occluders, shadowed, depth, image, pos, gnrm, albedo, contrib) if keep else 0.0

@@ -185,9 +185,9 @@ class _Builder:
         self.lights.append(light)
         self.light_hosts.append(int(host))
 
-    def add_model(self, model, center_xy: np.ndarray, z: float, yaw: float, kind: str) -> int:
+    def add_model(self, model, center_xy: np.ndarray, z: float, yaw: float, kind: str, scale: float = 1.0) -> int:
         """Place ``model`` (its frame: footprint centred at the origin, base at z = 0, front −y) at ``center_xy``,
-        base height ``z``, turned by ``yaw``; returns the new object id."""
+        base height ``z``, turned by ``yaw``, ``scale`` times its catalog size; returns the new object id."""
         loaded = self.model(model)
         object_id = len(self.objects) + 1
         rot = rotation_z(yaw)
@@ -200,7 +200,7 @@ class _Builder:
                 tex = self.image_texture(f"{model.key}#{k}", part.texture)
             # nothing is perfectly black (gloss-black paint still reflects a little)
             mat = self.material(np.maximum(part.color, 0.03), tex, part.emissive)
-            v = (part.vertices @ rot.T + t).astype(np.float32)
+            v = ((part.vertices if scale == 1.0 else part.vertices * scale) @ rot.T + t).astype(np.float32)
             n = None if part.normals is None else (part.normals @ rot.T).astype(np.float32)
             uv = part.uv if tex >= 0 else None
             self.parts.append(MeshPart(v, part.triangles.astype(np.int32), uv, n, mat, object_id))
@@ -731,7 +731,7 @@ def _chair_at_desk(b: _Builder, plan: _Plan, desk, chair) -> int:
 
 
 def generate_rooms(rng: np.random.Generator, index=None, *, n_objects: int | None = None,
-                   max_texture_side: int = 256) -> MeshWorld:
+                   max_texture_side: int = 256, options=None) -> MeshWorld:
     """A random furnished room of the ``rooms`` world.
 
     Args:
@@ -741,6 +741,8 @@ def generate_rooms(rng: np.random.Generator, index=None, *, n_objects: int | Non
         n_objects: furniture pieces to place (tables, chairs, beds …; small objects come on top), or None for a
             number that grows with the floor area (8–40).
         max_texture_side: longest side of the textures and photos, in texels.
+        options: the world options of :class:`~videomvs.synthetic.roomopts.RoomOptions` (clutter, photographic
+            surfaces, gloss, lighting; each with its own random stream), applied to the finished room; None = none.
     Returns:
         The :class:`~videomvs.synthetic.meshworld.MeshWorld`.
     Raises:
@@ -768,6 +770,8 @@ def generate_rooms(rng: np.random.Generator, index=None, *, n_objects: int | Non
     for _ in range(4):
         x0, y0, x1, y1 = plan.floor_rects[int(rng.integers(len(plan.floor_rects)))]
         b.targets.append(np.array([rng.uniform(x0 + 0.3, x1 - 0.3), rng.uniform(y0 + 0.3, y1 - 0.3), 0.0]))
+    if options is not None:
+        ambient = options.apply(b, plan, height, ambient)
     free = FreeSpace(clearance_map(plan.occupied, CELL), CELL)
     return MeshWorld(b.parts, b.materials, b.textures, b.lights, ambient, free, np.array(b.targets, float),
                      np.array([0.0, 0.0, 0.0]), np.array([lx, ly, height]), b.credits, b.objects,

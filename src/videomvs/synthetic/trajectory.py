@@ -10,10 +10,14 @@ the returned poses are ``world_T_cam`` (``docs/conventions.md``); the world is z
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from videomvs.synthetic.scene import FreeSpace
+
+if TYPE_CHECKING:
+    from videomvs.synthetic.motion import MotionProfile
 
 #: Minimum horizontal clearance (m) of waypoints and of the final smoothed path.
 WAYPOINT_CLEARANCE = 0.5
@@ -149,7 +153,8 @@ def _pick_view(rng: np.random.Generator, p: np.ndarray, targets: np.ndarray, yaw
 
 def generate_trajectory(rng: np.random.Generator, free: FreeSpace, targets: np.ndarray, n_frames: int, *,
                         fps: float = 30.0, speed_range: tuple[float, float] = (0.1, 0.5),
-                        look_distance: tuple[float, float] = LOOK_DISTANCE) -> np.ndarray:
+                        look_distance: tuple[float, float] = LOOK_DISTANCE,
+                        motion: "MotionProfile | None" = None) -> np.ndarray:
     """A hand-held scanning trajectory.
 
     Args:
@@ -160,6 +165,9 @@ def generate_trajectory(rng: np.random.Generator, free: FreeSpace, targets: np.n
         fps: frame rate (Hz) that speeds refer to.
         speed_range: (min, max) walking speed in m/s while moving (pauses have speed 0).
         look_distance: (min, max) distance in m of the points the camera picks to look at.
+        motion: a hand-held or head-mounted :class:`~videomvs.synthetic.motion.MotionProfile` (the ``handheld``
+            world option: pan rate limit, roll, shake, camera height and head bob), or None for the scanning
+            motion described above.
     Returns:
         (n_frames, 4, 4) float64 ``world_T_cam``.
     """
@@ -201,6 +209,8 @@ def generate_trajectory(rng: np.random.Generator, free: FreeSpace, targets: np.n
         turn = float(np.clip(_wrap(new_yaw - cur_yaw), -math.radians(110), math.radians(110)))
         fast = rng.uniform() < 0.25
         rate = math.radians(180 if fast else 90)  # mean angular speed limit (rad/s)
+        if motion is not None:
+            rate = min(rate, motion.pan_rate())
         duration = max(rng.uniform(0.3, 0.6) if fast else rng.uniform(0.7, 1.6), abs(turn) / rate)
         k = max(int(round(duration * fps)), 1)
         w = (np.arange(1, k + 1) / k)[: n_frames - f]
@@ -213,8 +223,9 @@ def generate_trajectory(rng: np.random.Generator, free: FreeSpace, targets: np.n
     yaw = yaw + smooth_noise(rng, n_frames, 0.8 * fps, math.radians(7.0))
     pitch = pitch + smooth_noise(rng, n_frames, 0.8 * fps, math.radians(3.5))
     pitch = np.clip(pitch, *(math.radians(a) for a in PITCH_RANGE_DEG))
-    roll = smooth_noise(rng, n_frames, 1.0 * fps, math.radians(2.5))
-    shake = [smooth_noise(rng, n_frames, 0.05 * fps, math.radians(0.15)) for _ in range(3)]
+    roll_deg, shake_deg = (2.5, 0.15) if motion is None else (motion.roll_std_deg, motion.shake_deg)
+    roll = smooth_noise(rng, n_frames, 1.0 * fps, math.radians(roll_deg))
+    shake = [smooth_noise(rng, n_frames, 0.05 * fps, math.radians(shake_deg)) for _ in range(3)]
     jitter = np.stack([smooth_noise(rng, n_frames, 0.1 * fps, 0.001) for _ in range(3)], axis=1)
 
     poses = np.zeros((n_frames, 4, 4))
@@ -222,4 +233,6 @@ def generate_trajectory(rng: np.random.Generator, free: FreeSpace, targets: np.n
     for i in range(n_frames):
         poses[i, :3, :3] = look_rotation(yaw[i] + shake[0][i], pitch[i] + shake[1][i], roll[i] + shake[2][i])
     poses[:, :3, 3] = positions + jitter
+    if motion is not None:
+        poses[:, :3, 3] = motion.adjust_positions(poses[:, :3, 3], speeds, fps)
     return poses

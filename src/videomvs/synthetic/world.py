@@ -7,6 +7,7 @@ textures from Debian packages as triangle meshes, :mod:`videomvs.synthetic.rooms
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Iterator
@@ -16,7 +17,7 @@ import torch
 import torch.nn.functional as F
 
 from videomvs.errors import ConfigError
-from videomvs.synthetic.intrinsics import sample_intrinsics
+from videomvs.synthetic.intrinsics import HFOV_RANGE_DEG, WIDE_HFOV_RANGE_DEG, sample_intrinsics
 from videomvs.synthetic.meshworld import MeshWorld
 from videomvs.synthetic.render import Renderer, RenderOutput, limit_cpu_threads
 from videomvs.synthetic.scene import GeneratedScene, generate_scene
@@ -27,6 +28,11 @@ from videomvs.synthetic.trajectory import LOOK_DISTANCE, generate_trajectory, sm
 WORLDS = ("procedural", "rooms")
 #: Distances (m) of the points the camera looks at in the rooms world: close-ups of furniture and corners too.
 ROOMS_LOOK_DISTANCE = (0.5, 5.0)
+#: The world options that close the sim-to-real gap (fields of :class:`SyntheticConfig`, all off by default).
+WORLD_OPTIONS = ("clutter", "photo_surfaces", "glossy", "lighting", "handheld", "wide_fov", "sensor",
+                 "rolling_shutter")
+#: The options that only the rooms world has.
+ROOMS_OPTIONS = ("clutter", "photo_surfaces", "glossy", "lighting")
 
 
 @dataclass
@@ -65,6 +71,32 @@ class SyntheticConfig:
     texture_size: int = 256
     """Side of each surface texture in texels (power of two); in the rooms world the longest side of the photo and
     model textures."""
+    clutter: bool = False
+    """Rooms world: many more small objects (the catalog's small models, scaled 0.7–1.4× and turned at random) on
+    tables, desks, shelves, dressers, kitchen counters and on the floor along walls and furniture
+    (:mod:`videomvs.synthetic.clutter`)."""
+    photo_surfaces: bool = False
+    """Rooms world: photographic floor, wall and furniture textures from the ``ufoai-textures`` package (wood,
+    tiles, carpet, fabric, plaster, brick, concrete, metal) at a random metric scale, and a random hue, saturation
+    and brightness for every material (:mod:`videomvs.synthetic.surfaces`)."""
+    glossy: bool = False
+    """Rooms world: specular (Blinn-Phong) highlights on part of the materials: polished floors, lacquered and
+    metal furniture (:mod:`videomvs.synthetic.surfaces`; a cheap approximation: highlights, no reflections)."""
+    lighting: bool = False
+    """Rooms world: lighting variety: sunlight through the windows (a shadowed directional light), extra lamps,
+    and dark rooms (:mod:`videomvs.synthetic.lighting`)."""
+    handheld: bool = False
+    """Hand-held or head-mounted motion: walking at 0.3–1.2 m/s (replaces min_speed/max_speed), pans up to about
+    60°/s, more roll and shake, head bob (:mod:`videomvs.synthetic.motion`)."""
+    wide_fov: bool = False
+    """Draw the horizontal field of view in 50–90° (phones, Kinect, HoloLens) instead of 55–70° (unless
+    hfov_deg is set)."""
+    sensor: bool = False
+    """The sensor of real captures: motion blur over the exposure time, auto-exposure and white-balance drift,
+    vignetting, signal-dependent noise, JPEG compression (:mod:`videomvs.synthetic.sensor`)."""
+    rolling_shutter: bool = False
+    """Rolling shutter: image rows exposed one after the other over a 15–33 ms readout
+    (:mod:`videomvs.synthetic.sensor`)."""
 
     def validate(self) -> None:
         """Raise :class:`~videomvs.errors.ConfigError` if a value is out of range."""
@@ -86,6 +118,27 @@ class SyntheticConfig:
             raise ConfigError("noise_std, exposure_jitter and blur_sigma must be ≥ 0")
         if self.texture_size < 8 or self.texture_size & (self.texture_size - 1):
             raise ConfigError(f"texture_size must be a power of two ≥ 8, got {self.texture_size}")
+        rooms_only = [name for name in ROOMS_OPTIONS if getattr(self, name)]
+        if rooms_only and self.world != "rooms":
+            raise ConfigError(f"{', '.join(rooms_only)} need world='rooms', got {self.world!r}")
+
+    def with_options(self, names: "tuple[str, ...] | list[str]") -> "SyntheticConfig":
+        """A copy with the named world options (:data:`WORLD_OPTIONS`) switched on; rooms-only options
+        (:data:`ROOMS_OPTIONS`) are skipped in the procedural world.
+
+        Raises:
+            ConfigError: an unknown option name.
+        """
+        unknown = sorted(set(names) - set(WORLD_OPTIONS))
+        if unknown:
+            raise ConfigError(f"unknown world option(s) {unknown}; known: {', '.join(WORLD_OPTIONS)}")
+        on = {n: True for n in names if self.world == "rooms" or n not in ROOMS_OPTIONS}
+        return dataclasses.replace(self, **on)
+
+    def option_rng(self, name: str) -> np.random.Generator:
+        """The random stream of world option ``name``: independent of the scene's main stream, so switching an
+        option on leaves everything else drawn from the seed as it was."""
+        return np.random.default_rng([self.seed, 0x5EED, WORLD_OPTIONS.index(name)])
 
 
 @dataclass
@@ -124,16 +177,23 @@ class SyntheticScene:
         if config.world == "rooms":
             from videomvs.synthetic.rooms import generate_rooms
 
+            from videomvs.synthetic.roomopts import room_options
+
             self.generated: GeneratedScene | MeshWorld = generate_rooms(
-                rng, n_objects=config.n_objects, max_texture_side=config.texture_size)
+                rng, n_objects=config.n_objects, max_texture_side=config.texture_size, options=room_options(config))
         else:
             self.generated = generate_scene(rng, n_objects=config.n_objects, texture_size=config.texture_size)
-        self.K_33 = sample_intrinsics(rng, config.width, config.height, config.hfov_deg)
+        self.K_33 = sample_intrinsics(rng, config.width, config.height, config.hfov_deg,
+                                      WIDE_HFOV_RANGE_DEG if config.wide_fov else HFOV_RANGE_DEG)
+        motion, speeds = None, (config.min_speed, config.max_speed)
+        if config.handheld:
+            from videomvs.synthetic.motion import WALKING_SPEED, draw_profile
+
+            motion, speeds = draw_profile(config.option_rng("handheld")), WALKING_SPEED
         self.world_T_cam = generate_trajectory(rng, self.generated.free_space, self.generated.targets,
-                                               config.n_frames, fps=config.fps,
-                                               speed_range=(config.min_speed, config.max_speed),
+                                               config.n_frames, fps=config.fps, speed_range=speeds,
                                                look_distance=ROOMS_LOOK_DISTANCE if config.world == "rooms"
-                                               else LOOK_DISTANCE)
+                                               else LOOK_DISTANCE, motion=motion)
         n = config.n_frames
         self._log_gain = smooth_noise(rng, n, 1.5 * config.fps, config.exposure_jitter)
         self._blur = rng.uniform(0.0, 1.0, n) * config.blur_sigma
@@ -142,13 +202,22 @@ class SyntheticScene:
             from videomvs.synthetic.raycast import MeshRenderer
 
             # ray casting runs on the CPU with every core (Embree and Numba's pool, unlike torch's OpenMP, stay
-            # fast on a busy machine); frames move to ``device`` afterwards
-            self.renderer = MeshRenderer(self.generated, self.K_33, config.width, config.height, cpu_threads=None)
+            # fast on a busy machine); frames move to ``device`` afterwards; with the lighting option the sun
+            # through the windows casts shadows too
+            extra = {"shadow_lights": 2} if config.lighting else {}
+            self.renderer = MeshRenderer(self.generated, self.K_33, config.width, config.height, cpu_threads=None,
+                                         **extra)
         else:
             self.renderer = Renderer(self.generated.geometry, self.K_33, config.width, config.height,
                                      device=device, cpu_threads=cpu_threads)
         self.cpu_threads = cpu_threads
         self._gain = self._auto_exposure() if config.world == "rooms" else 1.0
+        self.sensor = None
+        if config.sensor or config.rolling_shutter:
+            from videomvs.synthetic.sensor import draw_sensor
+
+            self.sensor = draw_sensor(config.option_rng("sensor"), n, config.fps, sensor=config.sensor,
+                                      rolling_shutter=config.rolling_shutter, darkness=self._gain)
 
     def __len__(self) -> int:
         return self.config.n_frames
@@ -187,6 +256,8 @@ class SyntheticScene:
         return float(np.clip(0.9 / max(p95, 1e-3), 0.4, 2.5))
 
     def _render_torch(self, i: int) -> tuple[torch.Tensor, torch.Tensor]:
+        if self.sensor is not None:
+            return self._render_sensor(i)
         out = self.renderer.render(self.world_T_cam[i])
         image, depth = out.image_hw3.to(self.device), out.depth_hw.to(self.device)
         gain = self._gain * math.exp(self._log_gain[i])
@@ -196,11 +267,55 @@ class SyntheticScene:
             image = _gaussian_blur_hw3(image, float(self._blur[i]))
         image = image * 255.0
         if self.config.noise_std > 0:
-            gen = torch.Generator(device=self.device)
-            gen.manual_seed((self._noise_seed + i * 1_000_003) % (2**63))
-            noise = torch.randn(image.shape, generator=gen, device=self.device, dtype=torch.float32)
-            image = image + self.config.noise_std * noise
+            image = self._add_noise(image, i, self.config.noise_std)
         return image.round_().clamp_(0.0, 255.0).to(torch.uint8), depth
+
+    def _add_noise(self, image: torch.Tensor, i: int, std: float | torch.Tensor) -> torch.Tensor:
+        """``image + std · N(0, 1)`` with frame ``i``'s own noise stream (``std``: a number or a per-pixel map)."""
+        gen = torch.Generator(device=self.device)
+        gen.manual_seed((self._noise_seed + i * 1_000_003) % (2**63))
+        noise = torch.randn(image.shape, generator=gen, device=self.device, dtype=torch.float32)
+        return image + std * noise
+
+    def _render_sensor(self, i: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Frame ``i`` through :attr:`sensor` (see :mod:`videomvs.synthetic.sensor`): the renders over the
+        exposure (and readout) window mixed row by row in linear light, exposure and white-balance gains,
+        vignetting, the per-frame blur of ``blur_sigma``, read + shot noise, JPEG. Depth: the render at the pose."""
+        from videomvs.synthetic import sensor as sensor_mod
+
+        model, cfg = self.sensor, self.config
+        focal = float(math.sqrt(self.K_33[0, 0] * self.K_33[1, 1]))
+        window = model.exposure_s + model.readout_s
+        times = sensor_mod.render_times(model, sensor_mod.image_motion_px(self.world_T_cam, i, cfg.fps, focal,
+                                                                          window))
+        weights = torch.from_numpy(sensor_mod.row_weights(model, times, cfg.height).astype(np.float32))
+        linear, depth = None, None
+        for m, tau in enumerate(times):
+            pose = sensor_mod.interpolate_pose(self.world_T_cam, i + float(tau) * cfg.fps)
+            out = self.renderer.render(pose)
+            if abs(float(tau)) < 1e-12:
+                depth = out.depth_hw.to(self.device)
+            part = out.image_hw3.to(self.device).square() * weights[:, m].to(self.device)[:, None, None]
+            linear = part if linear is None else linear + part
+        image = linear.sqrt()
+        gain = self._gain * math.exp(self._log_gain[i])
+        if model.photometric:
+            gain *= math.exp(float(model.log_ae_n[i]))
+            wb = torch.from_numpy(np.exp(model.log_wb_n3[i]).astype(np.float32)).to(self.device)
+            image = image * wb * sensor_mod.vignette_hw(model, cfg.width, cfg.height).to(self.device)
+        image = image * gain
+        if self._blur[i] >= 0.3:
+            image = _gaussian_blur_hw3(image, float(self._blur[i]))
+        image = image * 255.0
+        std = float(cfg.noise_std)
+        if model.photometric:
+            std = (cfg.noise_std ** 2 + model.shot * image.clamp(0.0, 255.0)).sqrt()
+        if cfg.noise_std > 0 or model.photometric:
+            image = self._add_noise(image, i, std)
+        image = image.round_().clamp_(0.0, 255.0).to(torch.uint8)
+        if model.photometric:
+            image = torch.from_numpy(sensor_mod.jpeg_roundtrip(image.cpu().numpy(), int(model.jpeg_quality_n[i])))
+        return image.to(self.device), depth
 
     def render(self, i: int) -> tuple[np.ndarray, np.ndarray]:
         """Frame ``i``: ``(image_hw3, depth_hw)``, (H, W, 3) uint8 RGB and (H, W) float32 metres (camera z)."""

@@ -23,7 +23,7 @@ from videomvs import __version__
 from videomvs.errors import ConfigError
 from videomvs.io_utils import write_json_atomic, write_png_atomic, write_text_atomic
 from videomvs.synthetic.meshworld import MeshWorld
-from videomvs.synthetic.world import SyntheticConfig, SyntheticScene
+from videomvs.synthetic.world import WORLD_OPTIONS, SyntheticConfig, SyntheticScene
 
 #: Largest depth (m) representable as uint16 millimetres; deeper pixels are written as 0 (no value).
 MAX_DEPTH_MM = 65535
@@ -56,7 +56,11 @@ def scene_summary(scene: SyntheticScene) -> dict:
     """What ``synthetic.json`` records: generator, version, config, the room; for the rooms world also the room
     type, the objects and every model, texture and photo used with its author, licence and source (attribution)."""
     config = scene.config
-    out = {"generator": "videomvs.synthetic", "version": __version__, "config": dataclasses.asdict(config)}
+    fields = dataclasses.asdict(config)
+    for name in WORLD_OPTIONS:  # options that are off are left out: the file stays as it was before they existed
+        if not fields[name]:
+            del fields[name]
+    out = {"generator": "videomvs.synthetic", "version": __version__, "config": fields}
     g = scene.generated
     if isinstance(g, MeshWorld):
         out.update({"room_size_m": [float(v) for v in g.bounds_max - g.bounds_min], **g.info,
