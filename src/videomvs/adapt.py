@@ -329,10 +329,11 @@ class AdaptSettings:
     """Evenly spaced windows on which the loss is measured before and after."""
     seed: int = 0
     """Seed of the window order."""
-    time_budget: float | None = 300.0
+    time_budget: float | None = 290.0
     """Wall-clock budget of the whole run in seconds (frames loaded, losses measured, steps): the steps stop when
     the next one and the final loss measurement would not fit, so that the run takes about this long on any CPU
-    (480 steps fit 300 s on an AMX Xeon, about 340 on an AVX2-only EPYC; docs/adaptation.md). None = no budget."""
+    (290 s, so that the command with its start-up stays within 5 minutes: on HoloLens all 480 steps fit on a 2-core
+    AMX Xeon, about 390 on a 2-core AVX2-only EPYC; docs/adaptation.md). None = no budget."""
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)

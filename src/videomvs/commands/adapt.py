@@ -37,9 +37,10 @@ class AdaptConfig:
     """Network; default: the one stored in --weights, else fusion."""
     steps: int = 480
     """Adam steps at most (one window of --subsequence consecutive keyframes each); --time-budget may stop them
-    earlier. 480 fit the 373-frame HoloLens scene in 5 minutes on a 2-core AMX Xeon (bf16); on a 2-core AVX2-only
-    EPYC (float32) about 340 fit (docs/adaptation.md)."""
-    time_budget: float | None = 300.0
+    earlier. On the 373-frame HoloLens scene, 2 threads: all 480 fit in 5 minutes on a 2-core AMX Xeon (bf16, 294
+    s); on a 2-core AVX2-only AMD EPYC (float32 channels-last, 0.73 s per step) the budget stops them at about 390
+    (docs/adaptation.md)."""
+    time_budget: float | None = 290.0
     """Wall-clock budget of the run in seconds (frames loaded, losses measured and steps): the steps stop when the
     next one and the final loss measurement would not fit, whatever the CPU; the log and the provenance say so.
     Pass a large value for exactly --steps steps."""
