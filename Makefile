@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 EXTRAS ?= test,viz,recon,rerun,train,onnx,capture
 # Furniture models and photos of `--world rooms` (Debian packages), and the sweethome3d jar (floor/wall textures),
 # extracted from its .deb without installing it (the package would pull Java).
-ASSET_PKGS := sweethome3d-furniture plasma-workspace-wallpapers gnome-backgrounds
+ASSET_PKGS := sweethome3d-furniture plasma-workspace-wallpapers gnome-backgrounds ufoai-textures
 SH3D_JAR := $(VENV)/share/sweethome3d/sweethome3d.jar
 
 .PHONY: venv system-deps demo test bench clean

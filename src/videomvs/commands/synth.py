@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass
 from typing import Literal
@@ -39,6 +40,10 @@ class SynthConfig:
     """Standard deviation of the slowly varying log exposure (0.1 = about ±10 %)."""
     blur_sigma: float = 0.0
     """Largest per-frame Gaussian blur in pixels (0 = sharp)."""
+    world_options: tuple[Literal["clutter", "photo_surfaces", "glossy", "lighting", "handheld", "wide_fov", "sensor",
+                                 "rolling_shutter"], ...] = ()
+    """World options to switch on (docs/synthetic.md, "World options"); clutter, photo_surfaces, glossy and
+    lighting need --world rooms."""
     device: str = "cpu"
     """Torch device to render on, e.g. cpu or cuda."""
     cpu_threads: int | None = 1
@@ -73,6 +78,8 @@ def run(config: SynthConfig) -> int:
                                 height=height, n_objects=config.objects, fps=config.fps, hfov_deg=config.hfov_deg,
                                 noise_std=config.noise_std, exposure_jitter=config.exposure_jitter,
                                 blur_sigma=config.blur_sigma)
+    if config.world_options:
+        synthetic = dataclasses.replace(synthetic, **{name: True for name in config.world_options})
     start = time.perf_counter()
     out = write_scene(synthetic, config.out, progress=config.progress, device=config.device,
                       overwrite=config.overwrite, cpu_threads=config.cpu_threads)

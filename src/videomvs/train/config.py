@@ -73,6 +73,10 @@ class DataConfig:
     """Objects per synthetic room (None: the generator's choice)."""
     synthetic_texture_size: int = 256
     """Texture side of synthetic surfaces (power of two)."""
+    synthetic_options: tuple[Literal["clutter", "photo_surfaces", "glossy", "lighting", "handheld", "wide_fov",
+                                     "sensor", "rolling_shutter"], ...] = ()
+    """World options of the synthetic scenes (videomvs.synthetic.SyntheticConfig, docs/synthetic.md "World
+    options"; rooms-only ones are skipped in procedural scenes of --data.world mix). Default: none."""
     cache_frames: int = 2048
     """Rendered synthetic frames kept in memory per data worker (least recently used are dropped)."""
     image_size: Optional[str] = None

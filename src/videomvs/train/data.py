@@ -680,6 +680,7 @@ def build_sources(
     synthetic_fps: float = 30.0,
     synthetic_world: str = "procedural",
     rooms_fraction: float = 0.5,
+    synthetic_options: Sequence[str] = (),
     cache_frames: int = 2048,
     max_scenes: int | None = None,
     progress: bool = False,
@@ -688,6 +689,7 @@ def build_sources(
 
     ``synthetic_world`` is "procedural", "rooms" or "mix"; with "mix", scene ``i`` comes from the rooms world when
     ``floor((i + 1)·rooms_fraction) > floor(i·rooms_fraction)``, so the two worlds interleave evenly at that ratio.
+    ``synthetic_options`` names world options (:meth:`videomvs.synthetic.SyntheticConfig.with_options`).
     """
     from tqdm import tqdm
 
@@ -712,6 +714,8 @@ def build_sources(
             cfg = SyntheticConfig(seed=synthetic_seed + i, world=worlds[i], n_frames=synthetic_frames,
                                   width=synthetic_size[0], height=synthetic_size[1], n_objects=synthetic_objects,
                                   texture_size=synthetic_texture_size, fps=synthetic_fps)
+            if synthetic_options:
+                cfg = cfg.with_options(tuple(synthetic_options))
             sources.append(SyntheticSource(cfg, cache_frames=cache_frames))
     return sources
 

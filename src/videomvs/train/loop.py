@@ -381,6 +381,7 @@ def build_datasets(cfg: AnyTrainConfig, progress: bool) -> tuple[TrainingDataset
     common = dict(synthetic_frames=d.synthetic_frames, synthetic_size=synth_size, synthetic_objects=d.synthetic_objects,
                   synthetic_texture_size=d.synthetic_texture_size, synthetic_fps=d.synthetic_fps,
                   synthetic_world=d.world, rooms_fraction=d.rooms_fraction, cache_frames=d.cache_frames,
+                  synthetic_options=tuple(d.synthetic_options),
                   max_scenes=d.max_scenes, progress=progress)
     crawl = dict(min_distance=d.min_pose_distance, max_distance=d.max_pose_distance,
                  pair_min_translation=d.pair_min_translation, translation_ratio=d.subsequence_translation_ratio,
