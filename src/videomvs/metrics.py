@@ -135,7 +135,7 @@ def evaluate_predictions(
         gts: P ground-truth depth maps ``(H, W)`` in metres.
         names: optional P frame names, stored as ``"name"`` in each per-frame entry.
         min_depth, max_depth: as :func:`depth_metrics`.
-        progress: show a tqdm progress bar.
+        progress: show a progress bar (plain lines when stderr is not a terminal).
 
     Returns:
         ``{"mean": {metric: value}, "per_frame": [{("name",) metric: value}], "n_frames": P,
@@ -145,10 +145,10 @@ def evaluate_predictions(
         raise ValueError(f"{len(preds)} predictions but {len(gts)} ground-truth maps")
     if names is not None and len(names) != len(preds):
         raise ValueError(f"{len(names)} names for {len(preds)} predictions")
-    from tqdm import tqdm
+    from videomvs.log import progress as progress_bar
 
     per_frame: list[dict[str, Any]] = []
-    for i in tqdm(range(len(preds)), desc="scoring", unit="frame", disable=not progress or None, leave=False):
+    for i in progress_bar(range(len(preds)), desc="scoring", unit="frame", disable=not progress, leave=False):
         try:
             metrics = depth_metrics(preds[i], gts[i], min_depth=min_depth, max_depth=max_depth)
         except ValueError as exc:

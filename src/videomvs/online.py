@@ -630,11 +630,11 @@ def predict_scene(
         NonFiniteDepthError: a prediction holds NaN, inf or non-positive depth (broken weights or input), naming
             the frame; checked as each prediction is made, before it is yielded.
     """
-    from tqdm import tqdm
+    from videomvs.log import progress as progress_bar
 
     if index_lines is None:
         n = len(scene) if max_frames is None else min(max_frames, len(scene))
-        for i in tqdm(range(n), desc="frames", unit="frame", disable=not progress):
+        for i in progress_bar(range(n), desc="frames", unit="frame", disable=not progress):
             pose = scene.world_T_cam[i]
             # frames whose pose is missing never need their image
             image = scene.image(i) if np.isfinite(pose).all() else None
@@ -653,7 +653,7 @@ def predict_scene(
             cache[i] = scene.image(i)
         return cache[i]
 
-    for parts in tqdm(index_lines, desc="keyframes", unit="kf", disable=not progress):
+    for parts in progress_bar(index_lines, desc="keyframes", unit="kf", disable=not progress):
         if parts is None:
             predictor.state = None
             continue

@@ -716,7 +716,7 @@ def run_suite(
     Raises:
         SuiteError, SceneError, WeightsError: bad input, before any output is written.
     """
-    from tqdm import tqdm
+    from videomvs.log import progress as progress_bar
 
     from videomvs.io_utils import write_json_atomic, write_text_atomic
 
@@ -737,7 +737,7 @@ def run_suite(
 
     # 2. predict (or read back) and score
     result = SuiteResult()
-    bar = tqdm(total=len(plans), desc="scenes", unit="scene", disable=not options.progress)
+    bar = progress_bar(total=len(plans), desc="scenes", unit="scene", disable=not options.progress)
     for setting in settings:
         result.by_setting[setting] = []
         for ref in refs:

@@ -183,7 +183,7 @@ def run(cfg: FuseConfig) -> int:
 
 def _fuse_into(cfg: FuseConfig, folder: Path, rerun_path: Path | None) -> str:
     """Fuse and write every output into ``folder`` (the temporary folder); returns the summary line."""
-    from tqdm import tqdm
+    from videomvs.log import progress as progress_bar
 
     from videomvs.errors import ConfigError
     from videomvs.io_utils import write_json_atomic, write_png_atomic
@@ -194,7 +194,7 @@ def _fuse_into(cfg: FuseConfig, folder: Path, rerun_path: Path | None) -> str:
     fusion = TSDFFusion(voxel=cfg.voxel, max_depth=cfg.max_depth, trunc=cfg.trunc)  # checks Open3D first
     names, frames, poses, source = _frames(cfg)
     progressive_files: list[str] = []
-    for frame in tqdm(frames, total=len(names), desc="TSDF fusion", unit="frame", disable=not cfg.progress):
+    for frame in progress_bar(frames, total=len(names), desc="TSDF fusion", unit="frame", disable=not cfg.progress):
         fused = fusion.integrate(frame.depth_hw, frame.image_rgb, frame.K_33, frame.world_T_cam)
         if fused and cfg.progressive and fusion.n_integrated % cfg.progressive == 0:
             rel = f"{PROGRESSIVE_DIR}/mesh_{fusion.n_integrated:05d}.ply"

@@ -124,7 +124,7 @@ def run(cfg: VideoConfig) -> int:
 
 
 def _write_video(cfg: VideoConfig, path: Path):
-    from tqdm import tqdm
+    from videomvs.log import progress as progress_bar
 
     from videomvs.data.scene import load_scene
     from videomvs.errors import ConfigError
@@ -143,7 +143,7 @@ def _write_video(cfg: VideoConfig, path: Path):
         raise ConfigError(f"--depth-max ({depth_max}) must be larger than --depth-min ({cfg.depth_min})")
 
     with Mp4Writer(path, fps=cfg.fps) as writer:
-        for k in tqdm(range(n), desc="video", unit="frame", disable=not cfg.progress):
+        for k in progress_bar(range(n), desc="video", unit="frame", disable=not cfg.progress):
             idx = indices[k]
             gt = scene.depth(idx) if scene.has_depth else None
             strip = strip_image(

@@ -574,12 +574,12 @@ def convert_scene(source: SceneSource, final_dir: Path, options: ConvertOptions,
     Returns:
         A :class:`SceneResult` with status ``"converted"``.
     """
-    from tqdm import tqdm
+    from videomvs.log import progress as progress_bar
 
     writer = SceneWriter(final_dir, source.K_33, source.image_size, options.size, source.has_depth)
     total = kept_count(source.num_frames, options.frame_skip) if source.num_frames is not None else None
     try:
-        with tqdm(total=total, desc=source.name, unit="frame", dynamic_ncols=True, leave=False) as bar:
+        with progress_bar(total=total, desc=source.name, unit="frame", dynamic_ncols=True, leave=False) as bar:
             for frame in source.frames(options.frame_skip):
                 writer.add(frame)
                 bar.update(1)

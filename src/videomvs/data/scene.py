@@ -531,11 +531,11 @@ def load_scene(
 
 def _check_all_files(image_paths: list[Path], depth_paths: list[Path] | None, image_size: tuple[int, int],
                      progress: bool = True) -> None:
-    from tqdm import tqdm
+    from videomvs.log import progress as progress_bar
 
     width, height = image_size
-    frames = tqdm(range(len(image_paths)), desc="checking scene files", unit="frame",
-                  disable=None if progress else True, leave=False)  # None: shown on a terminal only
+    frames = progress_bar(range(len(image_paths)), desc="checking scene files", unit="frame", disable=not progress,
+                          leave=False)
     for i in frames:
         rgb = read_image_rgb(image_paths[i])
         if rgb.shape[:2] != (height, width):

@@ -258,7 +258,7 @@ def fuse_depth_maps(
         voxel: voxel size in metres.
         max_depth: ignore depth beyond this many metres.
         trunc: SDF truncation in metres (``None``: ``3 × voxel``).
-        progress: show a tqdm progress bar.
+        progress: show a progress bar (plain lines when stderr is not a terminal).
         on_frame: called as ``on_frame(fusion, i)`` after frame i was fused (e.g. to save progressive meshes).
         backend: TSDF implementation, see :class:`TSDFFusion`.
 
@@ -279,9 +279,9 @@ def fuse_depth_maps(
     fusion = TSDFFusion(voxel=voxel, max_depth=max_depth, trunc=trunc, backend=backend)
     indices = range(n)
     if progress:
-        from tqdm import tqdm
+        from videomvs.log import progress as progress_bar
 
-        indices = tqdm(indices, desc="TSDF fusion", unit="frame")
+        indices = progress_bar(indices, desc="TSDF fusion", unit="frame")
     for i in indices:
         image = None if images is None else images[i]
         if fusion.integrate(depths[i], image, K[i], poses[i]) and on_frame is not None:

@@ -383,10 +383,10 @@ def crawl_samples(
     progress: bool = False,
 ) -> list[Sample]:
     """Samples of every source: pairs (:func:`crawl_pairs`) for ``length == 2``, else subsequences."""
-    from tqdm import tqdm
+    from videomvs.log import progress as progress_bar
 
     samples: list[Sample] = []
-    for s, source in enumerate(tqdm(sources, desc="crawling", unit="scene", disable=not progress or None,
+    for s, source in enumerate(progress_bar(sources, desc="crawling", unit="scene", disable=not progress,
                                     leave=False)):
         if length == 2:
             found = crawl_pairs(source.world_T_cam, min_distance=min_distance, max_distance=max_distance,
@@ -691,14 +691,14 @@ def build_sources(
     ``floor((i + 1)·rooms_fraction) > floor(i·rooms_fraction)``, so the two worlds interleave evenly at that ratio.
     ``synthetic_options`` names world options (:meth:`videomvs.synthetic.SyntheticConfig.with_options`).
     """
-    from tqdm import tqdm
+    from videomvs.log import progress as progress_bar
 
     sources: list[FrameSource] = []
     if split is not None:
         folders = read_split(split, root)
         if max_scenes is not None:
             folders = folders[:max_scenes]
-        for folder in tqdm(folders, desc="reading scenes", unit="scene", disable=not progress or None, leave=False):
+        for folder in progress_bar(folders, desc="reading scenes", unit="scene", disable=not progress, leave=False):
             sources.append(SceneFolderSource(folder))
     if n_synthetic:
         from videomvs.synthetic import SyntheticConfig
@@ -709,8 +709,8 @@ def build_sources(
             from videomvs.synthetic.assets import load_index
 
             load_index()  # fails early, naming the packages, when the assets are missing
-        for i in tqdm(range(count), desc="generating synthetic scenes", unit="scene",
-                      disable=not progress or None, leave=False):
+        for i in progress_bar(range(count), desc="generating synthetic scenes", unit="scene",
+                              disable=not progress, leave=False):
             cfg = SyntheticConfig(seed=synthetic_seed + i, world=worlds[i], n_frames=synthetic_frames,
                                   width=synthetic_size[0], height=synthetic_size[1], n_objects=synthetic_objects,
                                   texture_size=synthetic_texture_size, fps=synthetic_fps)

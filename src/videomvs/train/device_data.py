@@ -47,7 +47,7 @@ class DeviceSyntheticBatches:
                  augmentation: Augmentation | None = Augmentation(), plane_range: tuple[float, float] = (0.25, 20.0),
                  seed: int = 0, cache_frames: int = 100_000, progress: bool = False,
                  share_with: DeviceSyntheticBatches | None = None) -> None:
-        from tqdm import tqdm
+        from videomvs.log import progress as progress_bar
 
         from videomvs.synthetic import SyntheticScene
 
@@ -69,8 +69,8 @@ class DeviceSyntheticBatches:
             self.scenes = share_with.scenes
         else:
             self.scenes = [SyntheticScene(c, device=self.device, cpu_threads=None)
-                           for c in tqdm(configs, desc="building scenes", unit="scene",
-                                         disable=not progress or None, leave=False)]
+                           for c in progress_bar(configs, desc="building scenes", unit="scene",
+                                                 disable=not progress, leave=False)]
         self.samples: list[tuple[int, tuple[int, ...]]] = []
         for s, scene in enumerate(self.scenes):
             poses = np.asarray(scene.world_T_cam, dtype=np.float64)

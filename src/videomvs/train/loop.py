@@ -517,14 +517,14 @@ def validate(objective: torch.nn.Module, dataset: TrainingDataset, cfg: AnyTrain
 
     The caller puts the model in eval mode. Returns ``{"loss": …, "abs": …, "abs_inv": …, …}``.
     """
-    from tqdm import tqdm
+    from videomvs.log import progress as progress_bar
 
     from videomvs.metrics import depth_metrics, mean_metrics
 
     loader = torch.utils.data.DataLoader(dataset, batch_size=cfg.batch_size, shuffle=False,
                                          num_workers=min(cfg.data.workers, 2), worker_init_fn=worker_init)
     losses, per_frame = [], []
-    for batch in tqdm(loader, desc="validating", unit="batch", leave=False, disable=not progress or None):
+    for batch in progress_bar(loader, desc="validating", unit="batch", leave=False, disable=not progress):
         batch = _to_device(batch, device)
         loss, info = objective(batch["images"], batch["depths"], batch["world_T_cam"], batch["K"], None)
         losses.append(float(loss) * batch["images"].shape[0])
@@ -921,9 +921,9 @@ def _train(cfg: AnyTrainConfig, resuming: bool, run: Path, dist_info: DistInfo) 
     stage_index, stage_step = locate_step(stages, global_step)
     bar = None
     if progress:
-        from tqdm import tqdm
+        from videomvs.log import progress as progress_bar
 
-        bar = tqdm(total=total_steps, initial=global_step, desc="training", unit="step", dynamic_ncols=True)
+        bar = progress_bar(total=total_steps, initial=global_step, desc="training", unit="step", dynamic_ncols=True)
     stopped = False
     try:
         with _StopFlag() as stop_flag:
