@@ -201,3 +201,37 @@ def test_cli_rejects_zero_measurement_frames(scene_factory, tmp_path, capsys):
     assert cli_main(["keyframes", str(scene_factory()), "--measurement-frames", "0", "--out", str(out)]) == 2
     assert "--measurement-frames must be at least 1" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_keyframe_settings_have_one_home(tmp_path, capsys):
+    """The buffer, the online predictor and ``videomvs keyframes`` take their defaults from KeyframeSettings;
+    single fields override them; bad values are refused (the CLI with exit status 2)."""
+    import dataclasses
+
+    from videomvs.cli import main, parse_config
+    from videomvs.commands.keyframes import KeyframesConfig
+    from videomvs.keyframes import KeyframeSettings
+    from videomvs.models import build_network
+    from videomvs.online import OnlineDepthPredictor
+
+    defaults = KeyframeSettings()
+    assert KeyframeBuffer().settings == defaults
+    assert KeyframeBuffer(defaults, buffer_size=3).settings == dataclasses.replace(defaults, buffer_size=3)
+    cfg = parse_config("keyframes", KeyframesConfig, ["scene", "--out", "kf.txt"], "keyframes")
+    assert cfg.buffer == defaults
+    cfg = parse_config("keyframes", KeyframesConfig, ["scene", "--out", "kf.txt", "--optimal-t", "0.2",
+                                                      "--lost-after", "5"], "keyframes")
+    assert cfg.buffer == dataclasses.replace(defaults, optimal_t=0.2, lost_after=5)
+    K = np.array([[50.0, 0, 31.5], [0, 50.0, 31.5], [0, 0, 1]])
+    predictor = OnlineDepthPredictor(build_network("pair", n_planes=8, hyper_channels=4), K, (64, 64),
+                                     network_size=(64, 64), dtype="float32-exact", lost_after=2)
+    assert predictor.keyframe_settings == dataclasses.replace(defaults, lost_after=2)
+    assert predictor.buffer.lost_after == 2
+    with pytest.raises(ValueError, match="buffer_size must be at least 2"):
+        KeyframeSettings(buffer_size=1)
+    with pytest.raises(TypeError):
+        KeyframeBuffer(buffer_sise=3)
+    with pytest.raises(SystemExit) as exit_info:  # refused while the options are parsed
+        main(["keyframes", str(tmp_path), "--out", str(tmp_path / "kf.txt"), "--buffer-size", "1"])
+    assert exit_info.value.code == 2 and "buffer_size must be at least 2" in capsys.readouterr().err
+    assert not (tmp_path / "kf.txt").exists()

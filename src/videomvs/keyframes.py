@@ -14,6 +14,7 @@ caller must reset any fused state. The index-file format is described in ``docs/
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 from collections import deque
 from dataclasses import dataclass
@@ -26,6 +27,34 @@ if TYPE_CHECKING:
 
 TRACKING_LOST_LINE = "TRACKING LOST"
 """The line the official simulation writes to an index file when tracking is lost."""
+
+
+@dataclass(frozen=True)
+class KeyframeSettings:
+    """Settings of the online keyframe buffer; the defaults are the official test configuration's. The one home of
+    these values: the buffer, the online predictor, ``videomvs keyframes`` and adaptation's keyframe plan take
+    them from here."""
+
+    buffer_size: int = 30
+    """Keyframes kept in the buffer (the oldest are dropped); at least 2."""
+    keyframe_pose_distance: float = 0.1
+    """Minimum combined pose distance to the newest keyframe for a new keyframe."""
+    optimal_t: float = 0.15
+    """Ideal baseline in metres between reference and measurement frames."""
+    optimal_R: float = 0.0
+    """Ideal rotation measure between reference and measurement frames."""
+    lost_after: int = 30
+    """Tracking is lost after more than this many consecutive frames without a finite pose."""
+
+    def __post_init__(self) -> None:
+        if self.buffer_size < 2:
+            raise ValueError(f"buffer_size must be at least 2, got {self.buffer_size}")
+        if self.lost_after < 0:
+            raise ValueError(f"lost_after must be >= 0, got {self.lost_after}")
+
+    def with_overrides(self, **overrides: Any) -> "KeyframeSettings":
+        """These settings with some fields replaced (None values are ignored; unknown names are a TypeError)."""
+        return dataclasses.replace(self, **{k: v for k, v in overrides.items() if v is not None})
 
 
 def pose_distance_np(world_T_a: np.ndarray, world_T_b: np.ndarray) -> tuple[float, float, float]:
@@ -52,7 +81,8 @@ def pose_distance_np(world_T_a: np.ndarray, world_T_b: np.ndarray) -> tuple[floa
     return float(combined), float(R_measure), float(t_measure)
 
 
-def measurement_penalty(t_measure: float, R_measure: float, optimal_t: float = 0.15, optimal_R: float = 0.0) -> float:
+def measurement_penalty(t_measure: float, R_measure: float, optimal_t: float = KeyframeSettings.optimal_t,
+                        optimal_R: float = KeyframeSettings.optimal_R) -> float:
     """Official penalty of a measurement frame: ``|R − R*|² + w |t − t*|²``, ``w = 5`` below ``t*`` else 1."""
     t_diff = t_measure - optimal_t
     t_penalty = 5.0 * (abs(t_diff) ** 2.0) if t_diff < 0.0 else abs(t_diff) ** 2.0
@@ -90,30 +120,20 @@ class KeyframeBuffer:
     """The official online keyframe buffer.
 
     Args:
-        buffer_size: number of keyframes kept (the oldest are dropped).
-        keyframe_pose_distance: minimum combined pose distance to the newest keyframe for a new keyframe.
-        optimal_t: ideal translation (m) between reference and measurement frame.
-        optimal_R: ideal rotation measure between reference and measurement frame.
-        lost_after: tracking is lost after more than this many consecutive non-finite poses.
+        settings: the :class:`KeyframeSettings` (default: the official ones).
+        **overrides: single fields of them (``buffer_size``, ``keyframe_pose_distance``, ``optimal_t``,
+            ``optimal_R``, ``lost_after``).
+    Raises:
+        ValueError: ``buffer_size`` below 2 or a negative ``lost_after``.
     """
 
-    def __init__(
-        self,
-        buffer_size: int = 30,
-        keyframe_pose_distance: float = 0.1,
-        optimal_t: float = 0.15,
-        optimal_R: float = 0.0,
-        lost_after: int = 30,
-    ) -> None:
-        if buffer_size < 2:
-            raise ValueError(f"buffer_size must be at least 2, got {buffer_size}")
-        if lost_after < 0:
-            raise ValueError(f"lost_after must be >= 0, got {lost_after}")
-        self.buffer_size = int(buffer_size)
-        self.keyframe_pose_distance = float(keyframe_pose_distance)
-        self.optimal_t = float(optimal_t)
-        self.optimal_R = float(optimal_R)
-        self.lost_after = int(lost_after)
+    def __init__(self, settings: KeyframeSettings | None = None, **overrides: Any) -> None:
+        self.settings = (settings or KeyframeSettings()).with_overrides(**overrides)
+        self.buffer_size = int(self.settings.buffer_size)
+        self.keyframe_pose_distance = float(self.settings.keyframe_pose_distance)
+        self.optimal_t = float(self.settings.optimal_t)
+        self.optimal_R = float(self.settings.optimal_R)
+        self.lost_after = int(self.settings.lost_after)
         self._entries: deque[BufferEntry] = deque(maxlen=self.buffer_size)
         self._missing_count = 0
 
@@ -219,19 +239,16 @@ class KeyframeStep:
 def simulate_keyframes(
     world_T_cam: np.ndarray,
     n_measurement: int,
-    *,
-    buffer_size: int = 30,
-    keyframe_pose_distance: float = 0.1,
-    optimal_t: float = 0.15,
-    optimal_R: float = 0.0,
-    lost_after: int = 30,
+    settings: KeyframeSettings | None = None,
+    **overrides: Any,
 ) -> list[KeyframeStep]:
     """Run the keyframe buffer over a whole pose sequence.
 
     Args:
         world_T_cam: ``(N, 4, 4)`` camera-to-world poses (NaN/inf rows = tracking lost).
         n_measurement: requested measurement frames per keyframe.
-        buffer_size, keyframe_pose_distance, optimal_t, optimal_R, lost_after: as :class:`KeyframeBuffer`.
+        settings, **overrides: the buffer's :class:`KeyframeSettings` and single fields of them, as
+            :class:`KeyframeBuffer`.
 
     Returns:
         One :class:`KeyframeStep` per frame.
@@ -239,7 +256,7 @@ def simulate_keyframes(
     world_T_cam = np.asarray(world_T_cam, dtype=np.float64)
     if world_T_cam.ndim != 3 or world_T_cam.shape[1:] != (4, 4):
         raise ValueError(f"world_T_cam must have shape (N, 4, 4), got {world_T_cam.shape}")
-    buffer = KeyframeBuffer(buffer_size, keyframe_pose_distance, optimal_t, optimal_R, lost_after)
+    buffer = KeyframeBuffer(settings, **overrides)
     steps = []
     for i, pose in enumerate(world_T_cam):
         event = buffer.push(i, pose)
@@ -267,7 +284,8 @@ def keyframe_lines(
         scene_or_poses: a :class:`videomvs.data.scene.Scene`, or ``(N, 4, 4)`` camera-to-world poses.
         n_measurement: requested measurement frames per keyframe (at least 1).
         names: frame names for a pose array (default: the scene's image names, or ``str(i)``).
-        **buffer_kwargs: ``buffer_size``, ``keyframe_pose_distance``, ``optimal_t``, ``optimal_R``, ``lost_after``.
+        **buffer_kwargs: ``settings`` (:class:`KeyframeSettings`) and/or single fields of them (``buffer_size``,
+            ``keyframe_pose_distance``, ``optimal_t``, ``optimal_R``, ``lost_after``).
 
     Returns:
         The lines, without newlines.

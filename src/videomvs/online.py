@@ -26,7 +26,7 @@ import torch
 from videomvs.data.preprocess import Preprocessor, image_to_tensor
 from videomvs.data.scene import LAST_ROW_TOL, ORTHONORMAL_TOL
 from videomvs.errors import ConfigError, SceneError
-from videomvs.keyframes import TRACKING_LOST_LINE, KeyframeBuffer, KeyframeEvent
+from videomvs.keyframes import TRACKING_LOST_LINE, KeyframeBuffer, KeyframeEvent, KeyframeSettings
 from videomvs.models import FusionNet, FusionState, NetworkOutput, PairNet
 from videomvs.models.inference import Precision, for_inference, full_dtype, resolve_precision
 from videomvs.models.networks import StepHooks
@@ -261,7 +261,9 @@ class OnlineDepthPredictor:
             ``float32`` and ``bfloat16`` run a copy prepared by :func:`videomvs.models.inference.for_inference`
             (BatchNorms folded, activations fused, pre-packed channels-last convolutions; in bfloat16 the geometry
             and recurrent state stay float32); pass full-precision (float32) weights.
-        buffer_size, keyframe_pose_distance, optimal_t, optimal_R, lost_after: keyframe buffer settings.
+        keyframes: the keyframe buffer's :class:`~videomvs.keyframes.KeyframeSettings` (default: the official
+            ones); buffer_size, keyframe_pose_distance, optimal_t, optimal_R, lost_after: single fields of them
+            (None = from ``keyframes``).
         keep_outputs: keep each step's :class:`NetworkOutput` in the returned :class:`Prediction`.
         timer: optional :class:`StageTimes` to record per-stage wall times (synchronising CUDA).
         nonfinite_pose: what a pose with NaN/inf entries given to :meth:`step` means: ``"lost"`` (default here:
@@ -283,11 +285,12 @@ class OnlineDepthPredictor:
         crop: bool = False,
         device: str | torch.device = "cpu",
         dtype: str | torch.dtype | Precision = "auto",
-        buffer_size: int = 30,
-        keyframe_pose_distance: float = 0.1,
-        optimal_t: float = 0.15,
-        optimal_R: float = 0.0,
-        lost_after: int = 30,
+        keyframes: KeyframeSettings | None = None,
+        buffer_size: int | None = None,
+        keyframe_pose_distance: float | None = None,
+        optimal_t: float | None = None,
+        optimal_R: float | None = None,
+        lost_after: int | None = None,
         keep_outputs: bool = False,
         timer: StageTimes | None = None,
         nonfinite_pose: NonfinitePose = "lost",
@@ -320,8 +323,10 @@ class OnlineDepthPredictor:
         self.K_b33 = self._network_K_tensor(self.preprocessor.K_33)
         self._frame_K: tuple[bytes, torch.Tensor] | None = None  # cache of the last per-frame K
         self.n_measurement = n_measurement
-        self._buffer_settings = (buffer_size, keyframe_pose_distance, optimal_t, optimal_R, lost_after)
-        self.buffer = KeyframeBuffer(*self._buffer_settings)
+        self.keyframe_settings = (keyframes or KeyframeSettings()).with_overrides(
+            buffer_size=buffer_size, keyframe_pose_distance=keyframe_pose_distance, optimal_t=optimal_t,
+            optimal_R=optimal_R, lost_after=lost_after)
+        self.buffer = KeyframeBuffer(self.keyframe_settings)
         self.keep_outputs = keep_outputs
         self.timer = timer
         self.nonfinite_pose: NonfinitePose = nonfinite_pose
@@ -405,7 +410,7 @@ class OnlineDepthPredictor:
     def reset(self) -> None:
         """Start a new sequence: forget the keyframes, the fusion state, the missing-pose count and the frame
         counter; the next frame with a pose opens the buffer again (:attr:`KeyframeEvent.FIRST`)."""
-        self.buffer = KeyframeBuffer(*self._buffer_settings)
+        self.buffer = KeyframeBuffer(self.keyframe_settings)
         self.state = None
         self._counter = 0
         self._last_event = None

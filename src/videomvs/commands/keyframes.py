@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated
 
 import tyro
+
+from videomvs.keyframes import KeyframeSettings
 
 
 @dataclass
@@ -23,14 +25,8 @@ class KeyframesConfig:
     """Output index file (written atomically)."""
     measurement_frames: Annotated[int, tyro.conf.arg(metavar="N")] = 2
     """Measurement frames per keyframe (the official files use 1, 2 or 3)."""
-    buffer_size: int = 30
-    """Keyframes kept in the buffer."""
-    keyframe_pose_distance: float = 0.1
-    """Minimum pose distance to the newest keyframe for a new keyframe."""
-    optimal_t: float = 0.15
-    """Ideal baseline in metres between reference and measurement frames."""
-    optimal_r: float = 0.0
-    """Ideal rotation measure between reference and measurement frames."""
+    buffer: tyro.conf.OmitArgPrefixes[KeyframeSettings] = field(default_factory=KeyframeSettings)
+    """The keyframe buffer's settings (one definition with the library's :class:`KeyframeSettings`)."""
     check_images: bool = False
     """Also decode every image and depth file up front, catching truncated or corrupt files (373 HoloLens frames:
     about 5 s instead of 0.8 s). Without it the index needs only the poses and names (and the first image)."""
@@ -46,19 +42,10 @@ def run(cfg: KeyframesConfig) -> int:
 
     if cfg.measurement_frames < 1:
         raise ConfigError(f"--measurement-frames must be at least 1, got {cfg.measurement_frames}")
-    if cfg.buffer_size < 2:
-        raise ConfigError(f"--buffer-size must be at least 2, got {cfg.buffer_size}")
     if cfg.out.exists() and cfg.out.is_dir():
         raise ConfigError(f"--out {cfg.out} is a folder; expected a file name")
     scene = load_scene(cfg.scene, check_files=cfg.check_images, progress=cfg.progress)
-    lines = keyframe_lines(
-        scene,
-        cfg.measurement_frames,
-        buffer_size=cfg.buffer_size,
-        keyframe_pose_distance=cfg.keyframe_pose_distance,
-        optimal_t=cfg.optimal_t,
-        optimal_R=cfg.optimal_r,
-    )
+    lines = keyframe_lines(scene, cfg.measurement_frames, settings=cfg.buffer)
     write_text_atomic(cfg.out, "".join(line + "\n" for line in lines))
     n_lost = sum(1 for line in lines if line == TRACKING_LOST_LINE)
     print(
