@@ -81,7 +81,7 @@ def test_auto_picks_bfloat16_only_with_native_bf16(monkeypatch):
 
 def test_training_and_adaptation_ask_the_same_probe(monkeypatch):
     from videomvs.adapt import amp_dtype_for
-    from videomvs.train.loop import _amp_text, resolve_amp
+    from videomvs.train.distributed import describe_amp as _amp_text, resolve_amp
 
     cpu_device = torch.device("cpu")
     _simulate(monkeypatch, AMD_ZEN3)

@@ -92,7 +92,8 @@ def _recalibrate(model, state: dict, cfg: ExportWeightsConfig) -> int:
 
     from videomvs.train import checkpoint as ckpt_io
     from videomvs.train.config import FusionTrainConfig, PairTrainConfig, config_from_dict
-    from videomvs.train.loop import saved_run_config, build_datasets, recalibrate_bn
+    from videomvs.train.loop import build_datasets, recalibrate_bn
+    from videomvs.train.runlog import saved_run_config
     from videomvs.train.objectives import make_objective
 
     if "config" in state:

@@ -20,7 +20,6 @@ and the checkpoint restores the model, optimiser, loss scaler and RNG states.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import math
 import os
@@ -33,31 +32,36 @@ from typing import Any, Callable, Iterator
 import numpy as np
 import torch
 
-from videomvs.errors import ConfigError, MissingDependencyError, VideomvsError
+from videomvs.errors import ConfigError, VideomvsError
 from videomvs.log import logger
-from videomvs.io_utils import write_json_atomic, write_text_atomic
+from videomvs.io_utils import write_json_atomic
 from videomvs.models import PairNet, build_network
 from videomvs.models.networks import ArchConfig
 from videomvs.train import checkpoint as ckpt_io
-from videomvs.train.config import (
-    RESUME_MUTABLE,
-    FusionTrainConfig,
-    PairTrainConfig,
-    config_differences,
-    config_from_dict,
-    config_to_dict,
-)
+from videomvs.train.config import FusionTrainConfig, PairTrainConfig, config_to_dict
 from videomvs.train.data import (
     Augmentation,
     StreamBatchSampler,
     TrainingDataset,
     build_sources,
     crawl_samples,
-    denormalize_image,
     evenly_spaced,
     worker_init,
 )
+from videomvs.train.distributed import (  # noqa: F401  (parameter_checksum: re-exported for the DDP test)
+    DistInfo,
+    all_reduce_max,
+    all_reduce_mean,
+    barrier,
+    describe_amp,
+    gather_objects,
+    init_distributed,
+    parameter_checksum,
+    resolve_amp,
+    resolve_device,
+)
 from videomvs.train.objectives import make_objective
+from videomvs.train.runlog import RunLog, preview_image, resolve_run_config, write_run_config
 from videomvs.train.stages import (
     MODULE_GROUPS,
     Stage,
@@ -76,294 +80,6 @@ AnyTrainConfig = PairTrainConfig | FusionTrainConfig
 
 class TrainingError(VideomvsError):
     """Training cannot go on (e.g. the loss became non-finite)."""
-
-
-# ---------------------------------------------------------------------------------------------------------------
-# distributed set-up
-
-
-@dataclass(frozen=True)
-class DistInfo:
-    """Process group facts: ``rank``, ``world_size``, ``local_rank``; ``enabled`` when there are several processes."""
-
-    rank: int = 0
-    world_size: int = 1
-    local_rank: int = 0
-
-    @property
-    def enabled(self) -> bool:
-        return self.world_size > 1
-
-    @property
-    def is_main(self) -> bool:
-        return self.rank == 0
-
-
-def init_distributed(device_kind: str) -> DistInfo:
-    """Join the process group torchrun describes (``WORLD_SIZE``, ``RANK``, ``LOCAL_RANK``); single process otherwise."""
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    if world <= 1:
-        return DistInfo()
-    import torch.distributed as dist
-
-    rank = int(os.environ["RANK"])
-    local_rank = int(os.environ.get("LOCAL_RANK", rank))
-    if not dist.is_initialized():
-        backend = "nccl" if device_kind == "cuda" else "gloo"
-        if device_kind == "cuda":
-            torch.cuda.set_device(local_rank)
-        dist.init_process_group(backend=backend)
-    return DistInfo(rank=rank, world_size=world, local_rank=local_rank)
-
-
-def _all_reduce_max(values: list[float], dist_info: DistInfo, device: torch.device) -> list[float]:
-    if not dist_info.enabled:
-        return values
-    import torch.distributed as dist
-
-    t = torch.tensor(values, dtype=torch.float64, device=device)
-    dist.all_reduce(t, op=dist.ReduceOp.MAX)
-    return t.tolist()
-
-
-def _all_reduce_mean(values: list[float], dist_info: DistInfo, device: torch.device) -> list[float]:
-    if not dist_info.enabled:
-        return values
-    import torch.distributed as dist
-
-    t = torch.tensor(values, dtype=torch.float64, device=device)
-    dist.all_reduce(t, op=dist.ReduceOp.SUM)
-    return (t / dist_info.world_size).tolist()
-
-
-def _barrier(dist_info: DistInfo) -> None:
-    if dist_info.enabled:
-        import torch.distributed as dist
-
-        dist.barrier()
-
-
-def _gather_objects(obj: Any, dist_info: DistInfo) -> list[Any]:
-    if not dist_info.enabled:
-        return [obj]
-    import torch.distributed as dist
-
-    out: list[Any] = [None] * dist_info.world_size
-    dist.all_gather_object(out, obj)
-    return out
-
-
-def parameter_checksum(model: torch.nn.Module) -> str:
-    """SHA-256 of every parameter (names, shapes and bytes), for comparing replicas bit for bit.
-
-    Buffers (BatchNorm statistics) are left out: under DDP each process updates them with its own batch during
-    the forward pass, and rank 0's are broadcast at the start of the next one (rank 0's are the ones saved).
-    """
-    h = hashlib.sha256()
-    for name, t in sorted(model.named_parameters()):
-        h.update(name.encode())
-        h.update(str(tuple(t.shape)).encode())
-        h.update(t.detach().to("cpu").contiguous().numpy().tobytes())
-    return h.hexdigest()
-
-
-# ---------------------------------------------------------------------------------------------------------------
-# device and precision
-
-
-def resolve_device(kind: str, dist_info: DistInfo) -> torch.device:
-    """``auto`` → CUDA when available; under torchrun on CUDA the GPU of ``LOCAL_RANK``."""
-    if kind == "auto":
-        kind = "cuda" if torch.cuda.is_available() else "cpu"
-    if kind == "cuda":
-        if not torch.cuda.is_available():
-            raise ConfigError("--device cuda was requested but torch sees no CUDA device")
-        return torch.device("cuda", dist_info.local_rank if dist_info.enabled else torch.cuda.current_device())
-    return torch.device("cpu")
-
-
-def resolve_amp(amp: str, device: torch.device) -> tuple[torch.dtype | None, bool]:
-    """(autocast dtype or None, whether a loss scaler is needed) for ``--amp``.
-
-    ``auto``: bf16 on CUDA (fp16 + loss scaling where bf16 is unsupported); on the CPU bf16 when the CPU has native
-    bf16 instructions (AMX-BF16 / AVX512-BF16, :func:`videomvs.cpu.bf16_supported`, the one capability probe),
-    else off."""
-    if amp == "off":
-        return None, False
-    if amp == "auto" and device.type != "cuda":
-        from videomvs import cpu
-
-        return (torch.bfloat16, False) if cpu.bf16_supported() else (None, False)
-    if amp == "auto":
-        return (torch.bfloat16, False) if torch.cuda.is_bf16_supported() else (torch.float16, True)
-    if amp == "bf16":
-        return torch.bfloat16, False
-    return torch.float16, device.type == "cuda"
-
-
-def _amp_text(amp: str, amp_dtype: torch.dtype | None, device: torch.device) -> str:
-    """How the run's precision was chosen, for the log (:func:`videomvs.cpu.amp_text`)."""
-    from videomvs import cpu
-
-    chosen = {torch.bfloat16: "bf16", torch.float16: "fp16"}.get(amp_dtype, "off") if amp_dtype is not None else "off"
-    return cpu.amp_text(amp, chosen, device.type)
-
-
-# ---------------------------------------------------------------------------------------------------------------
-# configuration in the run folder
-
-
-def saved_run_config(run: Path) -> dict[str, Any] | None:
-    """The parsed ``RUN/config.json`` of a training run, or None when the run has none.
-
-    Raises:
-        ConfigError: the file is not valid JSON.
-    """
-    path = run / "config.json"
-    if not path.is_file():
-        return None
-    try:
-        return json.loads(path.read_text(encoding="utf-8"))
-    except json.JSONDecodeError as exc:
-        raise ConfigError(f"{path}: not valid JSON ({exc})") from None
-
-
-def resolve_run_config(cfg: AnyTrainConfig) -> tuple[AnyTrainConfig, bool]:
-    """The configuration to run and whether this continues an existing run.
-
-    Without ``--resume`` the run folder must not hold a run. With it the saved configuration is used; options of
-    :data:`RESUME_MUTABLE` given on the command line replace the saved ones, any other difference from the saved
-    configuration is a :class:`ConfigError`.
-    """
-    run = Path(cfg.out)
-    saved = saved_run_config(run)
-    if not cfg.resume:
-        if saved is not None or ckpt_io.list_checkpoints(run):
-            raise ConfigError(f"{run} already holds a training run; pass --resume to continue it, or another --out")
-        return cfg, False
-    if saved is None:
-        raise ConfigError(f"--resume: {run / 'config.json'} not found (no run to continue in {run})")
-    if saved.get("network") != cfg.network:
-        raise ConfigError(f"--resume: {run} holds a {saved.get('network')} training run, not {cfg.network}")
-    saved_cfg = config_from_dict(type(cfg), saved["config"], str(run / "config.json"))
-    defaults = type(cfg)(out=cfg.out)
-    given = {name for name, _, _ in config_differences(defaults, cfg)}  # options set on the command line
-    problems = []
-    merged = config_to_dict(saved_cfg)
-    for name, saved_value, new_value in config_differences(saved_cfg, cfg):
-        if name in ("out", "resume"):
-            continue
-        if name not in given:
-            continue  # not given: keep the saved value
-        if name in RESUME_MUTABLE:
-            node = merged
-            *parents, leaf = name.split(".")
-            for p in parents:
-                node = node[p]
-            node[leaf] = new_value
-        else:
-            problems.append(f"--{name.replace('_', '-')} (saved {saved_value!r}, given {new_value!r})")
-    if problems:
-        raise ConfigError(
-            f"--resume continues {run} with its saved configuration; these options differ: {'; '.join(problems)}"
-        )
-    merged["resume"] = True
-    merged["out"] = str(cfg.out)
-    merged["stop_after"] = cfg.stop_after  # a limit of this invocation only, never inherited
-    return config_from_dict(type(cfg), merged, "resumed configuration"), True
-
-
-def write_run_config(cfg: AnyTrainConfig, stages: list[Stage], dist_info: DistInfo) -> None:
-    """``RUN/config.json``: the configuration, the resolved architecture, image size and stages."""
-    from videomvs import __version__
-
-    payload = {
-        "network": cfg.network,
-        "config": config_to_dict(dataclasses.replace(cfg, resume=False, stop_after=None)),
-        "resolved": {
-            "arch": cfg.arch_config().to_dict(),
-            "image_size": list(cfg.image_size()),
-            "stages": [dataclasses.asdict(s) for s in stages],
-            "world_size": dist_info.world_size,
-            "global_batch_size": cfg.batch_size * dist_info.world_size,
-            "videomvs_version": __version__,
-            "torch_version": torch.__version__,
-        },
-    }
-    write_json_atomic(Path(cfg.out) / "config.json", payload)
-
-
-# ---------------------------------------------------------------------------------------------------------------
-# logging
-
-
-class RunLog:
-    """TensorBoard writer and ``metrics.jsonl`` of the main process (no-ops elsewhere)."""
-
-    def __init__(self, run: Path, *, enabled: bool, tensorboard: bool, purge_step: int | None) -> None:
-        self.enabled = enabled
-        self.path = run / "metrics.jsonl"
-        self.writer = None
-        if not enabled:
-            return
-        if purge_step is not None and self.path.is_file():  # drop what was logged after the checkpoint
-            kept = []
-            for line in self.path.read_text(encoding="utf-8").splitlines():
-                try:
-                    if json.loads(line).get("step", 0) <= purge_step:
-                        kept.append(line)
-                except json.JSONDecodeError:  # a line cut short when the process was killed
-                    continue
-            write_text_atomic(self.path, "".join(line + "\n" for line in kept))
-        if tensorboard:
-            try:
-                from torch.utils.tensorboard import SummaryWriter
-            except ImportError as exc:
-                raise MissingDependencyError(
-                    f"TensorBoard logging needs the tensorboard package ({exc}); install it with "
-                    "pip install 'videomvs[train]' (or pip install tensorboard), or pass --no-tensorboard"
-                ) from None
-            self.writer = SummaryWriter(str(run / "tb"), purge_step=purge_step)
-
-    def scalars(self, step: int, values: dict[str, float], record: dict[str, Any]) -> None:
-        if not self.enabled:
-            return
-        if self.writer is not None:
-            for tag, v in values.items():
-                if v is not None and math.isfinite(v):
-                    self.writer.add_scalar(tag, v, step)
-        with open(self.path, "a", encoding="utf-8") as fh:
-            fh.write(json.dumps({"step": step, **record}) + "\n")
-
-    def image(self, tag: str, image_hw3: np.ndarray, step: int) -> None:
-        if self.enabled and self.writer is not None:
-            self.writer.add_image(tag, image_hw3, step, dataformats="HWC")
-
-    def close(self) -> None:
-        if self.writer is not None:
-            self.writer.flush()
-            self.writer.close()
-
-
-def preview_image(image_3hw: torch.Tensor, gt_1hw: torch.Tensor, pred_1hw: torch.Tensor) -> np.ndarray:
-    """Input | ground truth | prediction, side by side, depth colour-mapped over the ground truth's range."""
-    rgb = denormalize_image(image_3hw)
-    gt = gt_1hw[0].detach().float().cpu().numpy()
-    pred = pred_1hw[0].detach().float().cpu().numpy()
-    valid = gt[gt > 0]
-    lo, hi = (float(valid.min()), float(valid.max())) if valid.size else (0.25, 5.0)
-    hi = max(hi, lo + 1e-3)
-    try:
-        from videomvs.viz.colormap import colorize_depth
-
-        gt_rgb, pred_rgb = colorize_depth(gt, lo, hi), colorize_depth(pred, lo, hi)
-    except ImportError:  # matplotlib missing: grey levels
-        def grey(d: np.ndarray) -> np.ndarray:
-            g = np.clip((d - lo) / (hi - lo), 0, 1) * 255
-            return np.repeat(np.where(d > 0, g, 0).astype(np.uint8)[..., None], 3, axis=2)
-
-        gt_rgb, pred_rgb = grey(gt), grey(pred)
-    return np.concatenate([rgb, gt_rgb, pred_rgb], axis=1)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -778,7 +494,7 @@ class _Trainer:
     def log_step(self, stage: Stage, loss_value: float, info: dict[str, Any], lr: float, seconds: float) -> None:
         count = float(info["l1_inv_count"])
         l1 = float(info["l1_inv_sum"]) / count if count > 0 else float("nan")
-        loss_mean, l1_mean = _all_reduce_mean([loss_value, l1], self.dist_info, self.device)
+        loss_mean, l1_mean = all_reduce_mean([loss_value, l1], self.dist_info, self.device)
         self.log.scalars(self.global_step, {"train/loss": loss_mean, "train/l1_inv_full": l1_mean,
                                             "train/lr": lr, "train/sec_per_step": seconds},
                          {"split": "train", "stage": stage.name, "loss": loss_mean, "l1_inv_full": l1_mean,
@@ -798,12 +514,12 @@ class _Trainer:
                 ckpt_io.save_checkpoint(ckpt_io.best_checkpoint_path(self.run, stage.name), checkpoint_payload(
                     self.cfg, self.model, self.global_step, stage.name, val=metrics))
             set_train_mode(self.model, stage, freeze_bn=self.cfg.freeze_bn)
-        self.best = _gather_objects(self.best, self.dist_info)[0]
-        _barrier(self.dist_info)
+        self.best = gather_objects(self.best, self.dist_info)[0]
+        barrier(self.dist_info)
 
     def save(self, k: int, stage_done: int, sr: _StageRun) -> None:
         """A numbered checkpoint (every process's RNG state gathered; rank 0 writes and prunes)."""
-        rng_all = _gather_objects(ckpt_io.capture_rng(), self.dist_info)
+        rng_all = gather_objects(ckpt_io.capture_rng(), self.dist_info)
         if self.dist_info.is_main:
             payload = checkpoint_payload(
                 self.cfg, self.model, self.global_step, self.stages[k].name,
@@ -814,7 +530,7 @@ class _Trainer:
                 config=json.dumps(config_to_dict(self.cfg)))
             ckpt_io.save_checkpoint(ckpt_io.step_checkpoint_path(self.run, self.global_step), payload)
             ckpt_io.prune_checkpoints(self.run, self.cfg.keep_checkpoints)
-        _barrier(self.dist_info)
+        barrier(self.dist_info)
 
     # -- the loop -----------------------------------------------------------------------------------------
     def run_stage(self, k: int, done_in_stage: int, batches: Iterator, stop_flag: _StopFlag, bar: Any,
@@ -826,7 +542,7 @@ class _Trainer:
 
         def check_loss(loss_value: float) -> None:  # one collective: a stop request anywhere, a bad loss anywhere
             nonfinite = 0.0 if math.isfinite(loss_value) else 1.0
-            stop_now[0], any_nonfinite = _all_reduce_max([float(stop_flag.requested), nonfinite], self.dist_info,
+            stop_now[0], any_nonfinite = all_reduce_max([float(stop_flag.requested), nonfinite], self.dist_info,
                                                          self.device)
             if any_nonfinite:
                 raise TrainingError(
@@ -885,11 +601,11 @@ def _train(cfg: AnyTrainConfig, resuming: bool, run: Path, dist_info: DistInfo) 
     model.to(device)
     if device.type == "cpu":  # oneDNN's convolutions want NHWC end to end (bf16; float32 too: 11 % on AVX2)
         model.to(memory_format=torch.channels_last)
-    _barrier(dist_info)
+    barrier(dist_info)
     if dist_info.is_main:
         run.mkdir(parents=True, exist_ok=True)
         write_run_config(cfg, stages, dist_info)
-    _barrier(dist_info)
+    barrier(dist_info)
 
     global_step = int(state["step"]) if state is not None else 0
     log = RunLog(run, enabled=dist_info.is_main, tensorboard=cfg.tensorboard,
@@ -900,7 +616,7 @@ def _train(cfg: AnyTrainConfig, resuming: bool, run: Path, dist_info: DistInfo) 
     for note in notes:
         trainer.info(f"  {note}")
     trainer.info(f"  {sum(p.numel() for p in model.parameters()):,} parameters; {dist_info.world_size} process(es) "
-                 f"on {device}; AMP {_amp_text(cfg.amp, amp_dtype, device)}; stages "
+                 f"on {device}; AMP {describe_amp(cfg.amp, amp_dtype, device)}; stages "
                  + ", ".join(f"{s.name} ({s.steps})" for s in stages))
     if state is not None:
         rng_states = state.get("rng") or []
@@ -953,7 +669,7 @@ def _verify_replicas(cfg: AnyTrainConfig, run: Path, model: torch.nn.Module, ste
     """Under torchrun: write every process's parameter checksum to replicas.json; error if any differs."""
     if not (dist_info.enabled and cfg.verify_replicas):
         return
-    sums = _gather_objects(parameter_checksum(model), dist_info)
+    sums = gather_objects(parameter_checksum(model), dist_info)
     if dist_info.is_main:
         write_json_atomic(run / "replicas.json", {"step": step, "checksums": sums, "identical": len(set(sums)) == 1})
     if len(set(sums)) != 1:
