@@ -13,7 +13,12 @@ settings) and ``OUT/adaptation.png`` (abs-rel along each scene's sequence, a run
 
 Scenes: ``hololens-000`` and ``iclnuim-livingroom1`` from ``../shared/data``; ``synthetic-SEED`` (procedural) and
 ``synthetic-rooms-SEED`` held-out synthetic scenes (seeds 9000xx; training used seeds below 1000), rendered once
-into ``--cache`` at 320×256.
+into ``--cache`` at 320×256; the guard's failure-case and tuning scenes (:data:`GUARD_SCENES`, ``fc-*`` and
+``tune-*``, 160×128, 10–44 keyframes), ``--scenes guard`` for all of them.
+
+``--trace`` (offline) also scores the whole scene with the weights of every guard check (ground truth, here
+only): ``offline.trace`` lists the step, the guard's held-out signals and the abs-rel, so guard rules can be
+compared on one run per scene.
 """
 
 from __future__ import annotations
@@ -41,9 +46,33 @@ from videomvs.weights import load_weights, network_input_size, resolve_weights  
 
 SHARED = REPO.parent / "shared" / "data"
 
+_FAST = dict(min_speed=0.4, max_speed=0.9)
+GUARD_SCENES: dict[str, dict] = {
+    "fc-proc-short": dict(world="procedural", seed=810000, n_frames=60, **_FAST),
+    "fc-proc-exposure": dict(world="procedural", seed=810001, n_frames=100, exposure_jitter=0.35, **_FAST),
+    "fc-proc-blur": dict(world="procedural", seed=810002, n_frames=100, blur_sigma=2.5, **_FAST),
+    "fc-proc-slow": dict(world="procedural", seed=810003, n_frames=240, min_speed=0.05, max_speed=0.12),
+    "fc-proc-flatwalls": dict(world="procedural", seed=810004, n_frames=100, texture_size=8, n_objects=2, **_FAST),
+    "fc-rooms-sensor": dict(world="rooms", seed=810005, n_frames=100, sensor=True, handheld=True),
+    "fc-rooms-gloss": dict(world="rooms", seed=810006, n_frames=100, glossy=True, lighting=True, **_FAST),
+    "fc-rooms-short-wide": dict(world="rooms", seed=810007, n_frames=60, wide_fov=True, sensor=True, handheld=True),
+    "tune-proc-800000": dict(world="procedural", seed=800000, n_frames=160, **_FAST),
+    "tune-rooms-800001": dict(world="rooms", seed=800001, n_frames=160, **_FAST),
+}
+"""The guard's scenes (issue 27), 160×128: failure cases (fc: short, auto-exposure jumps, blur, slow motion with
+small baselines, textureless walls, sensor effects with hand-held motion, gloss and lighting, a short wide-angle
+capture) and two longer tuning scenes; seeds 81xxxx and 8000xx, none used in training."""
+
 
 def scene_path(name: str, cache: Path, frames: int) -> Path:
     """The folder of a named scene (synthetic ones are rendered into ``cache`` on first use)."""
+    if name in GUARD_SCENES:
+        from videomvs.synthetic import SyntheticConfig, write_scene
+
+        path = cache / name
+        if not (path / "poses.txt").is_file():
+            write_scene(SyntheticConfig(width=160, height=128, **GUARD_SCENES[name]), path, progress=False)
+        return path
     if not name.startswith("synthetic-"):
         return SHARED / name
     from videomvs.synthetic import SyntheticConfig, write_scene
@@ -92,14 +121,23 @@ def measure_scene(name: str, path: Path, args) -> dict:
         model = load_weights(weights)
         settings = AdaptSettings(steps=args.steps, lr=args.lr, params=args.params, subsequence=args.subsequence,
                                  amp=args.amp, loss=SelfSupWeights(smoothness=args.smoothness,
-                                                                   consistency=args.consistency, scales=args.scales))
+                                                                   consistency=args.consistency, scales=args.scales),
+                                 steps_per_window=args.steps_per_window, guard=args.guard, force=args.force)
+        trace: list[dict] = []
+
+        def score_check(step: int, m) -> None:  # --trace: the whole scene with this check's weights (ground truth)
+            with torch.no_grad():
+                trace.append({"step": step, **run_predictions(m, scored, size, max_frames=args.max_frames)["mean"]})
+
         report = adapt_model(model, load_scene_without_depth(path, max_frames=args.max_frames), settings,
-                             network_size=size, progress=False)
+                             network_size=size, progress=False, on_check=score_check if args.trace else None)
         result["offline"] = run_predictions(model, scored, size, max_frames=args.max_frames)
         result["offline"]["adapt"] = report.to_dict()
+        result["offline"]["trace"] = trace
         result["offline"]["settings"] = settings.to_dict()
         print(f"{name} offline: abs_rel {result['offline']['mean']['abs_rel']:.4f} (adapt {report.seconds:.0f} s, "
-              f"loss {report.loss_before:.4f} -> {report.loss_after:.4f})", flush=True)
+              f"{report.steps} steps, {report.outcome}, loss {report.loss_before:.4f} -> {report.loss_after:.4f})",
+              flush=True)
     if "online" in modes:
         settings = OnlineAdaptSettings(params=args.online_params, lr=args.online_lr, steps=args.online_steps,
                                        every=args.online_every, replay=args.online_replay, amp=args.amp,
@@ -174,6 +212,10 @@ def main() -> int:
     ap.add_argument("--cache", type=Path, default=REPO / ".cache" / "adaptation")
     ap.add_argument("--steps", type=int, default=AdaptSettings.steps)
     ap.add_argument("--lr", type=float, default=AdaptSettings.lr)
+    ap.add_argument("--steps-per-window", type=float, default=AdaptSettings.steps_per_window)
+    ap.add_argument("--guard", action=argparse.BooleanOptionalAction, default=AdaptSettings.guard)
+    ap.add_argument("--force", action=argparse.BooleanOptionalAction, default=AdaptSettings.force)
+    ap.add_argument("--trace", action="store_true", help="offline: score the whole scene at every guard check")
     ap.add_argument("--params", default=AdaptSettings.params)
     ap.add_argument("--subsequence", type=int, default=AdaptSettings.subsequence)
     ap.add_argument("--amp", default="auto")
@@ -199,6 +241,8 @@ def main() -> int:
                     help="instead of measuring: merge the adaptation.json of these folders (runs split over cores, "
                          "one mode or scene each) into OUT/adaptation.json and OUT/adaptation.png")
     args = ap.parse_args()
+    if args.scenes == ["guard"]:
+        args.scenes = list(GUARD_SCENES)
     if args.threads:
         torch.set_num_threads(args.threads)
     args.out.mkdir(parents=True, exist_ok=True)

@@ -96,7 +96,7 @@ def test_short_offline_adaptation_lowers_the_photometric_loss(synthetic_scene, n
 
     _, _, model = _bundled_fusion()
     before = {k: v.clone() for k, v in model.state_dict().items()}
-    settings = AdaptSettings(steps=6, lr=1e-4, warmup_steps=1, subsequence=2, eval_windows=4, amp="off")
+    settings = AdaptSettings(steps=6, lr=1e-4, warmup_steps=1, subsequence=2, eval_windows=4, amp="off", guard=False)
     report = adapt_model(model, load_scene_without_depth(synthetic_scene), settings, network_size=SIZE,
                          progress=False, log=lambda _: None)
     assert report.steps == 6 and report.keyframes > 5
@@ -124,7 +124,7 @@ def test_time_budget_stops_the_steps_and_says_so(synthetic_scene, monkeypatch):
     monkeypatch.setattr(adapt_module.time, "perf_counter", lambda: clock["now"])
     lines: list[str] = []
     settings = AdaptSettings(steps=50, lr=1e-4, warmup_steps=1, subsequence=2, eval_windows=2, amp="off",
-                             time_budget=100.0)
+                             time_budget=100.0, short_budget=None, guard=False)
     report = adapt_model(model, load_scene_without_depth(synthetic_scene), settings, network_size=SIZE,
                          progress=False, log=lines.append)
     # 20 s measuring before, 20 s after: 60 s for steps of 10 s each
@@ -132,7 +132,7 @@ def test_time_budget_stops_the_steps_and_says_so(synthetic_scene, monkeypatch):
     assert report.seconds <= 100.0 + 1e-9
     assert any(line.startswith(f"time budget: stopping after {report.steps} of 50 steps") for line in lines)
     unbudgeted = AdaptSettings(steps=3, lr=1e-4, warmup_steps=1, subsequence=2, eval_windows=2, amp="off",
-                               time_budget=None)
+                               time_budget=None, short_budget=None, guard=False)
     report = adapt_model(model, load_scene_without_depth(synthetic_scene), unbudgeted, network_size=SIZE,
                          progress=False, log=lambda _: None)
     assert report.steps == 3 and not report.stopped_by_budget
@@ -152,7 +152,7 @@ def test_parameter_sets(params, synthetic_scene):
         norms = {id(p) for m in model.modules() if isinstance(m, torch.nn.BatchNorm2d) for p in m.parameters()}
         assert names and trainable == norms
     before = {k: v.clone() for k, v in model.state_dict().items()}
-    settings = AdaptSettings(steps=1, subsequence=2, eval_windows=1, params=params, amp="off")
+    settings = AdaptSettings(steps=1, subsequence=2, eval_windows=1, params=params, amp="off", guard=False)
     adapt_model(model, load_scene_without_depth(synthetic_scene), settings, network_size=SIZE, progress=False,
                 log=lambda _: None)
     after = model.state_dict()
@@ -172,7 +172,7 @@ def test_adapt_command_writes_provenance_and_predict_uses_it(synthetic_scene, tm
     shutil.copytree(synthetic_scene, scene, ignore=shutil.ignore_patterns("depth"))
     out = tmp_path / "adapted.safetensors"
     assert main(["adapt", str(scene), "--out", str(out), "--steps", "2", "--subsequence", "2", "--amp", "off",
-                 "--max-frames", "24", "--no-progress"]) == 0
+                 "--max-frames", "24", "--no-progress", "--no-guard", "--min-keyframes", "2"]) == 0
     prov = read_metadata(out)["provenance"]
     info = prov["adaptation"]
     assert info["base_sha256"] == sha256_file(base) and info["scene"] == str(scene.resolve())
@@ -184,7 +184,7 @@ def test_adapt_command_writes_provenance_and_predict_uses_it(synthetic_scene, tm
     assert config["weights_metadata"]["provenance"]["adaptation"]["base_sha256"] == info["base_sha256"]
     # a second run into the same file is allowed (it is adapted weights), a foreign file is not
     assert main(["adapt", str(scene), "--out", str(out), "--steps", "1", "--subsequence", "2", "--amp", "off",
-                 "--max-frames", "24", "--no-progress"]) == 0
+                 "--max-frames", "24", "--no-progress", "--no-guard", "--min-keyframes", "2"]) == 0
     foreign = tmp_path / "other.safetensors"
     foreign.write_bytes(b"x")
     assert main(["adapt", str(scene), "--out", str(foreign), "--steps", "1", "--no-progress"]) == 2
@@ -396,7 +396,9 @@ def test_cli_defaults_are_the_settings_defaults():
     from videomvs.commands.adapt import AdaptConfig
     from videomvs.commands.predict import PredictConfig
 
-    for field in ("steps", "lr", "params", "subsequence", "measurement_frames", "amp"):
+    for field in ("steps", "lr", "params", "subsequence", "measurement_frames", "amp", "time_budget",
+                  "steps_per_window", "short_budget", "min_keyframes", "guard", "guard_every", "guard_max_scale",
+                  "guard_max_change", "force"):
         assert getattr(AdaptConfig, field) == getattr(AdaptSettings, field), field
     for field in ("params", "lr", "anchor", "warmup", "base_check", "every", "steps"):
         assert getattr(PredictConfig, f"adapt_{field}") == getattr(OnlineAdaptSettings, field), field
@@ -409,7 +411,8 @@ def test_pair_network_adapts_offline_and_online(synthetic_scene):
 
     model = load_weights(resolve_weights(None, "pair")[0])
     scene = load_scene_without_depth(synthetic_scene, max_frames=16)
-    report = adapt_model(model, scene, AdaptSettings(steps=2, subsequence=2, eval_windows=2, amp="off"),
+    report = adapt_model(model, scene, AdaptSettings(steps=2, subsequence=2, eval_windows=2, amp="off", guard=False,
+                                                       min_keyframes=1, min_train_windows=1),
                          network_size=SIZE, progress=False, log=lambda _: None)
     assert report.steps == 2 and np.isfinite(report.loss_after)
     predictor = OnlineDepthPredictor(model, scene.K, scene.image_size, network_size=SIZE,

@@ -32,15 +32,11 @@ Ground truth is never read: :func:`load_scene_without_depth` never opens ``depth
 
 from __future__ import annotations
 
-import contextlib
-import copy
 import dataclasses
 import math
 import os
-import statistics
 import tempfile
 import time
-from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Literal, Sequence
@@ -54,7 +50,7 @@ from videomvs.errors import ConfigError, SceneError
 from videomvs.io_utils import sha256_file
 from videomvs.keyframes import KeyframeEvent, simulate_keyframes
 from videomvs.train.selfsup import (
-    SelfSupWeights, denormalize_image, depth_consistency, identity_error, selfsup_loss,
+    SelfSupWeights, denormalize_image, depth_consistency, selfsup_loss,
 )
 
 ParamSet = Literal["all", "decoder-cell", "norm"]
@@ -242,7 +238,8 @@ def amp_dtype_for(amp: str, device: torch.device) -> torch.dtype | None:
 # the loss of one window
 
 def window_loss(
-    objective, frames: SceneFrames, window: Sequence[PlannedKeyframe], weights: SelfSupWeights
+    objective, frames: SceneFrames, window: Sequence[PlannedKeyframe], weights: SelfSupWeights,
+    depths: list[torch.Tensor] | None = None,
 ) -> tuple[torch.Tensor, dict[str, float]]:
     """Self-supervised loss of a window of consecutive keyframes, averaged over its keyframes.
 
@@ -252,6 +249,7 @@ def window_loss(
         frames: the preprocessed frames (every keyframe of the window and its measurement frames).
         window: the keyframes, in stream order (the fusion network carries its state through them).
         weights: loss weights.
+        depths: when given, each keyframe's predicted full-resolution depth (1, 1, h, w), detached, is appended.
     Returns:
         ``(loss, terms)``: scalar float32 loss (differentiable) and the mean ``photometric``, ``smoothness``,
         ``consistency`` and ``mask_fraction`` as floats.
@@ -291,6 +289,8 @@ def window_loss(
         for key in ("photometric", "smoothness", "mask_fraction"):
             sums[key] += float(terms[key])
         previous = (depth, pose)
+        if depths is not None:
+            depths.append(out.depth.depth_full.detach().float())
         if isinstance(model, FusionNet):
             assert out.state is not None
             state = FusionState(hidden=out.state.hidden, cell=out.state.cell,
@@ -307,8 +307,10 @@ class AdaptSettings:
     """What offline adaptation does (recorded in the adapted weights' provenance)."""
 
     steps: int = 480
-    """Adam steps (one window each); on tuning scenes twice the steps per keyframe of the earlier 240 gained more
-    (docs/adaptation.md)."""
+    """Adam steps at most (one window each); ``steps_per_window`` and the time budget may give fewer."""
+    steps_per_window: float = 16.0
+    """Steps per training window (0 = always ``steps``): the schedule scales with the scene. HoloLens' 283
+    windows reach the 480 cap; a 25-keyframe scene gets what its shorter budget (``short_budget``) allows."""
     lr: float = 5e-5
     """Adam learning rate (constant after a short linear warm-up)."""
     warmup_steps: int = 10
@@ -326,19 +328,68 @@ class AdaptSettings:
     grad_clip: float = 1.0
     """Gradient-norm clipping."""
     eval_windows: int = 8
-    """Evenly spaced windows on which the loss is measured before and after."""
+    """Evenly spaced training windows on which the loss is measured before and after."""
     seed: int = 0
     """Seed of the window order."""
     time_budget: float | None = 290.0
-    """Wall-clock budget of the whole run in seconds (frames loaded, losses measured, steps): the steps stop when
-    the next one and the final loss measurement would not fit, so that the run takes about this long on any CPU
-    (290 s, so that the command with its start-up stays within 5 minutes: on HoloLens all 480 steps fit on a 2-core
-    AMX Xeon, about 390 on a 2-core AVX2-only EPYC; docs/adaptation.md). None = no budget."""
+    """Wall-clock budget of the whole run in seconds (frames loaded, losses measured, guard checks, steps): the
+    steps stop when the next one and the final measurements would not fit, so that the run takes about this long
+    on any CPU (290 s, so that the command with its start-up stays within 5 minutes: on HoloLens all 480 steps fit
+    on a 2-core AMX Xeon, about 390 on a 2-core AVX2-only EPYC; docs/adaptation.md). None = no budget."""
+    short_keyframes: int = 25
+    """Scenes with at most this many keyframes are short: their budget is ``short_budget``."""
+    short_budget: float | None = 45.0
+    """Time budget of a short scene in seconds (so that ``adapt`` on it costs under a minute with its start-up);
+    None = ``time_budget``."""
+    min_keyframes: int = 10
+    """The floor: a scene with fewer keyframes is not adapted (the base weights are returned, with the reason)."""
+    min_train_windows: int = 3
+    """The floor: fewer training windows (after the held-out blocks) are not adapted either."""
+    guard: bool = True
+    """Hold out keyframes and keep the best weights seen on them, the base weights included (:mod:`videomvs.adapt_guard`)."""
+    guard_holdout_every: int = 8
+    """One held-out block per this many keyframes (at least ``guard_min_blocks``)."""
+    guard_block: int = 2
+    """Consecutive keyframes per held-out block (2: one pair for the consistency signal)."""
+    guard_min_blocks: int = 2
+    """Held-out blocks at least; a scene too short for them is refused."""
+    guard_every: int = 10
+    """Steps between guard checks (and one after the last step)."""
+    guard_consistency_weight: float = 1.0
+    """Weight of the held-out multi-view consistency (relative to the base's) in the guard's score, beside the
+    held-out photometric loss (relative to the base's)."""
+    guard_max_scale: float = 0.1
+    """Largest ``|log median(D / D_base)|`` of the held-out keyframes for weights to be kept (0.1 ≈ 10 % scale)."""
+    guard_max_change: float = 0.25
+    """Largest mean per-pixel ``|D − D_base| / D_base`` of the held-out keyframes for weights to be kept."""
+    guard_min_gain: float = 0.0
+    """Adapted weights must beat the base weights' score by this fraction to be kept."""
+    guard_patience: int = 0
+    """Stop after this many checks in a row without a new best (0 = run the whole schedule)."""
+    force: bool = False
+    """Keep the last weights even when the guard judged other ones (possibly the base weights) better."""
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
         d["loss"] = self.loss.to_dict()
         return d
+
+    def check(self) -> None:
+        """Raise :class:`ConfigError` for values out of range."""
+        if self.steps < 0 or self.subsequence < 1 or self.measurement_frames < 1 or not self.lr > 0:
+            raise ConfigError("steps must be >= 0, subsequence and measurement_frames >= 1, lr > 0")
+        if self.steps_per_window < 0 or self.min_keyframes < 1 or self.min_train_windows < 1:
+            raise ConfigError("steps_per_window must be >= 0, min_keyframes and min_train_windows >= 1")
+        if self.guard and (self.guard_block < 2 or self.guard_min_blocks < 1 or self.guard_holdout_every < 1
+                           or self.guard_every < 1):
+            raise ConfigError("the guard needs guard_block >= 2, guard_min_blocks, guard_holdout_every and "
+                              "guard_every >= 1")
+        if not (self.guard_max_scale > 0 and self.guard_max_change > 0 and 0 <= self.guard_min_gain < 1):
+            raise ConfigError("guard_max_scale and guard_max_change must be positive, 0 <= guard_min_gain < 1")
+        for name in ("time_budget", "short_budget"):
+            value = getattr(self, name)
+            if value is not None and not value > 0:
+                raise ConfigError(f"{name} must be a positive number of seconds, got {value}")
 
 
 @dataclass
@@ -357,12 +408,24 @@ class AdaptReport:
     trainable_parameters: int = 0
     amp: str = "off"
     stopped_by_budget: bool = False
-    """The time budget ended the steps before ``settings.steps``."""
+    """The time budget ended the steps before the schedule's."""
+    planned_steps: int = 0
+    """The schedule's steps for this scene (:func:`videomvs.adapt_guard.plan_schedule`)."""
+    budget: float | None = None
+    """The time budget this scene got."""
+    outcome: str = "adapted"
+    """``adapted``, ``rolled-back`` (earlier weights were better), ``base`` (the base weights are returned),
+    ``forced`` (``force`` kept the last weights), ``refused`` (below the floor), ``unguarded`` (no guard)."""
+    message: str = ""
+    """The one line that says what the guard (or the floor) decided."""
+    guard: dict | None = None
+    """The guard's checks (held-out signals per check) and its decision."""
 
     def to_dict(self) -> dict:
+        """The report as JSON-ready values (without the per-step losses; NaN as None)."""
         d = dataclasses.asdict(self)
         d.pop("losses")
-        return d
+        return {k: None if isinstance(v, float) and not math.isfinite(v) else v for k, v in d.items()}
 
 
 def _mean_loss(objective, frames: SceneFrames, windows: Sequence[Sequence[PlannedKeyframe]],
@@ -386,24 +449,25 @@ def recalibrate_norms(objective, frames: SceneFrames, windows: Sequence[Sequence
 
 
 def _train_windows(objective, frames: SceneFrames, windows: Sequence[Sequence[PlannedKeyframe]],
-                   params: list[nn.Parameter], settings: AdaptSettings, progress: bool,
-                   log: Callable[[str], None], deadline: float | None = None) -> tuple[list[float], bool]:
-    """``settings.steps`` Adam steps, each on a random window (linear warm-up, gradient clipping); a non-finite
-    loss skips its step. With a ``deadline`` (``time.perf_counter()`` value) the steps stop when the mean step time
-    says the next one would end after it. Returns the loss of every step taken, and whether the deadline stopped
-    them."""
+                   params: list[nn.Parameter], settings: AdaptSettings, steps: int, progress: bool,
+                   log: Callable[[str], None], deadline: float | None = None,
+                   after_step: Callable[[int], bool] | None = None) -> tuple[list[float], bool]:
+    """``steps`` Adam steps, each on a random window (linear warm-up, gradient clipping); a non-finite loss skips
+    its step. With a ``deadline`` (``time.perf_counter()`` value) the steps stop when the mean step time says the
+    next one would end after it; ``after_step(n)`` (the guard) is called after step n and stops them by returning
+    True. Returns the loss of every step taken, and whether the deadline stopped them."""
     from tqdm import tqdm
 
     optimizer = _adam(params, settings.lr)
     rng = np.random.default_rng(settings.seed)
     losses: list[float] = []
-    bar = tqdm(range(settings.steps), desc="adapt", unit="step", disable=not progress)
+    bar = tqdm(range(steps), desc="adapt", unit="step", disable=not progress)
     first = time.perf_counter()
     try:
         for step in bar:
             now = time.perf_counter()
             if deadline is not None and step > 0 and now + (now - first) / step > deadline:
-                log(f"time budget: stopping after {step} of {settings.steps} steps "
+                log(f"time budget: stopping after {step} of {steps} steps "
                     f"({(now - first) / step:.2f} s per step on this CPU)")
                 return losses, True
             for group in optimizer.param_groups:
@@ -420,85 +484,150 @@ def _train_windows(objective, frames: SceneFrames, windows: Sequence[Sequence[Pl
             losses.append(value)
             if progress and step % 10 == 0:
                 bar.set_postfix(loss=f"{np.mean(losses[-20:]):.4f}")
+            if after_step is not None and after_step(step + 1):
+                log(f"guard: stopping after {step + 1} of {steps} steps ({settings.guard_patience} checks without "
+                    "a better held-out score)")
+                break
     finally:
         bar.close()
     return losses, False
 
 
+def _refused(keyframes: int, windows: int, reason: str, start: float, log: Callable[[str], None]) -> AdaptReport:
+    """The report of a scene below the floor: nothing trained, the base weights returned."""
+    message = f"adapt refused: {reason}; the base weights are returned unchanged"
+    log(message)
+    nan = float("nan")
+    return AdaptReport(keyframes=keyframes, windows=windows, steps=0, seconds=time.perf_counter() - start,
+                       loss_before=nan, loss_after=nan, photometric_before=nan, photometric_after=nan,
+                       outcome="refused", message=message)
+
+
 def adapt_model(model, scene, settings: AdaptSettings = AdaptSettings(), *, network_size: tuple[int, int],
-                crop: bool = False, progress: bool = True, log: Callable[[str], None] = print) -> AdaptReport:
-    """Adapt ``model`` in place to ``scene`` with the self-supervised losses.
+                crop: bool = False, progress: bool = True, log: Callable[[str], None] = print,
+                on_check: Callable[[int, nn.Module], None] | None = None) -> AdaptReport:
+    """Adapt ``model`` in place to ``scene`` with the self-supervised losses, guarded by held-out keyframes.
 
     Args:
         model: a :class:`~videomvs.models.PairNet` or :class:`~videomvs.models.FusionNet` (float32).
         scene: the :class:`~videomvs.data.scene.Scene` (its ground truth, if any, is not read).
-        settings: steps, learning rate, parameter set, window length, loss weights.
+        settings: schedule, learning rate, parameter set, window length, loss weights, guard.
         network_size: (width, height) network input (as ``predict``).
         crop: centre-crop as ``predict --crop``.
         progress: show a progress bar.
         log: where progress lines go.
+        on_check: called with (step, model) after each guard check (the benchmark scores the weights there).
     Returns:
-        The :class:`AdaptReport` (loss before and after on fixed windows, wall time).
+        The :class:`AdaptReport`; ``model`` holds the weights it names (``outcome``): the best the guard saw, the
+        base weights, or with ``force`` the last ones.
     Raises:
         SceneError: the scene has no keyframe with a measurement frame.
     """
-    from videomvs.train.data import evenly_spaced
-    from videomvs.train.objectives import make_objective
+    from videomvs.adapt_guard import plan_schedule, split_holdout
 
     start = time.perf_counter()
-    if settings.steps < 0 or settings.subsequence < 1 or settings.measurement_frames < 1 or settings.lr <= 0:
-        raise ConfigError("steps must be >= 0, subsequence and measurement_frames >= 1, lr > 0")
+    settings.check()
     segments = keyframe_plan(scene.world_T_cam, settings.measurement_frames)
     windows = make_windows(segments, settings.subsequence)
     if not windows:
         raise SceneError(f"{scene.root}: no keyframe with a measurement frame (the camera must move about 10 cm "
                          "between two frames with valid poses); nothing to adapt to")
-    needed = {k.index for w in windows for k in w} | {m for w in windows for k in w for m in k.measurement_indices}
+    keyframes = sum(len(s) for s in segments)
+    split = split_holdout(segments, settings.subsequence, settings.guard_holdout_every if settings.guard else 0,
+                          settings.guard_block, settings.guard_min_blocks)
+    schedule = plan_schedule(keyframes, split, settings)
+    if schedule.refused:
+        return _refused(keyframes, len(windows), schedule.refused, start, log)
+    every = [w for w in split.train] + [b for b in split.holdout]
+    needed = {k.index for w in every for k in w} | {m for w in every for k in w for m in k.measurement_indices}
     frames = load_frames(scene, sorted(needed), network_size, crop=crop)
+    report = _adapt_frames(model, frames, split, schedule, settings, start, progress, log, on_check)
+    report.keyframes, report.windows = keyframes, len(split.train)
+    return report
+
+
+def _adapt_frames(model, frames: SceneFrames, split, schedule, settings: AdaptSettings, start: float,
+                  progress: bool, log: Callable[[str], None], on_check) -> AdaptReport:
+    """The steps of :func:`adapt_model` on loaded frames, with the guard's checks; the model ends with the chosen
+    weights."""
+    from videomvs.adapt_guard import HoldoutGuard, checks_due, describe_outcome
+    from videomvs.train.data import evenly_spaced
+    from videomvs.train.objectives import make_objective
+
     device = next(model.parameters()).device
     amp_dtype = amp_dtype_for(settings.amp, device)
     layout = torch.channels_last if device.type == "cpu" else torch.contiguous_format
     model.to(memory_format=layout)  # oneDNN's convolutions want NHWC end to end (bf16, and float32 on AVX2 too)
     objective = make_objective(model, model.network_name, amp_dtype=amp_dtype)
     model.eval()
-    evaluation = evenly_spaced(windows, settings.eval_windows)
+    evaluation = evenly_spaced(split.train, settings.eval_windows)
+    guard = HoldoutGuard(objective, frames, split.holdout, settings) if settings.guard else None
     flags = [p.requires_grad for p in model.parameters()]
+    state = {"last_check": 0}
+
+    def check(step: int) -> bool:
+        guard.check(step, model)
+        state["last_check"] = step
+        if on_check is not None:
+            on_check(step, model)
+        return guard.should_stop()
+
     try:
-        if settings.params == "norm":
-            recalibrate_norms(objective, frames, windows[:: max(1, len(windows) // 32)], settings.loss)
-        params = select_parameters(model, settings.params)
         measured = time.perf_counter()
+        if guard is not None:
+            check(0)
+        if settings.params == "norm":
+            recalibrate_norms(objective, frames, split.train[:: max(1, len(split.train) // 32)], settings.loss)
+        params = select_parameters(model, settings.params)
         loss_before, photometric_before = _mean_loss(objective, frames, evaluation, settings.loss)
-        deadline = None  # the final measurement takes as long as the first one did
-        if settings.time_budget is not None:
-            deadline = start + settings.time_budget - (time.perf_counter() - measured)
-        log(f"adapting {sum(p.numel() for p in params):,} parameters ({settings.params}) on {len(needed)} frames, "
-            f"{sum(len(s) for s in segments)} keyframes, {len(windows)} windows of {settings.subsequence}; "
-            f"precision {_amp_line(settings.amp, amp_dtype, device)}; loss before {loss_before:.4f}")
-        losses, stopped = _train_windows(objective, frames, windows, params, settings, progress, log, deadline)
+        deadline = None  # the final measurement (and check) takes as long as the first ones did
+        if schedule.budget is not None:
+            deadline = start + schedule.budget - (time.perf_counter() - measured)
+        log(f"adapting {sum(p.numel() for p in params):,} parameters ({settings.params}) on {len(frames.rows)} "
+            f"frames, {len(split.train)} training windows of {settings.subsequence}, "
+            f"{sum(len(b) for b in split.holdout)} held-out keyframes; {schedule.steps} steps at most in "
+            f"{schedule.budget or math.inf:.0f} s; precision {_amp_line(settings.amp, amp_dtype, device)}; "
+            f"loss before {loss_before:.4f}")
+        after = (lambda n: check(n) if checks_due(n, settings.guard_every) else False) if guard else None
+        losses, stopped = _train_windows(objective, frames, split.train, params, settings, schedule.steps,
+                                         progress, log, deadline, after)
+        if guard is not None and state["last_check"] != len(losses) and losses:
+            check(len(losses))
     finally:
         for p, flag in zip(model.parameters(), flags):
             p.requires_grad_(flag)
-        model.to(memory_format=torch.contiguous_format).eval()
+    outcome, message = "unguarded", ""
+    if guard is not None:
+        outcome, message = describe_outcome(guard, settings.force, len(losses))
+        if outcome != "forced":
+            guard.restore(model)
+        log(message)
+    model.to(memory_format=torch.contiguous_format).eval()
     loss_after, photometric_after = _mean_loss(objective, frames, evaluation, settings.loss)
     seconds = time.perf_counter() - start
     log(f"loss after {loss_after:.4f} ({len(losses)} steps, {seconds:.0f} s)")
-    return AdaptReport(keyframes=sum(len(s) for s in segments), windows=len(windows), steps=len(losses),
-                       seconds=seconds, loss_before=loss_before, loss_after=loss_after,
-                       photometric_before=photometric_before, photometric_after=photometric_after, losses=losses,
+    return AdaptReport(keyframes=0, windows=0, steps=len(losses), seconds=seconds, loss_before=loss_before,
+                       loss_after=loss_after, photometric_before=photometric_before,
+                       photometric_after=photometric_after, losses=losses,
                        trainable_parameters=int(sum(p.numel() for p in params)),
                        amp={None: "off", torch.bfloat16: "bf16"}.get(amp_dtype, str(amp_dtype)),
-                       stopped_by_budget=stopped)
+                       stopped_by_budget=stopped, planned_steps=schedule.steps, budget=schedule.budget,
+                       outcome=outcome, message=message,
+                       guard=guard.summary(outcome, settings.force) if guard is not None else None)
 
 
 def adapted_provenance(base_path: Path, base_meta: dict, scene_root: Path, settings: AdaptSettings,
                        report: AdaptReport, network_size: tuple[int, int]) -> dict[str, Any]:
     """Provenance of adapted weights: the base file (path, SHA-256, its provenance), the scene, the settings, the
-    report (steps, wall time, loss before/after) and the time; ``input_size`` and ``preset`` are kept on top so that
-    ``predict`` runs the adapted file at the base's size."""
+    report (steps, wall time, loss before/after, the guard's checks) and the time; ``outcome`` says whether the
+    weights are adapted or the base ones (the guard fired, or the scene was below the floor); ``input_size`` and
+    ``preset`` are kept on top so that ``predict`` runs the adapted file at the base's size."""
     base = dict(base_meta.get("provenance") or {})
+    source = f"self-supervised adaptation (videomvs adapt) of {base_path.name}"
+    if report.outcome in ("base", "refused"):
+        source = f"{base_path.name} unchanged: videomvs adapt kept the base weights ({report.message})"
     return {
-        "source": f"self-supervised adaptation (videomvs adapt) of {base_path.name}",
+        "source": source,
         "input_size": list(network_size),
         **({"preset": base["preset"]} if base.get("preset") else {}),
         "adaptation": {
@@ -507,6 +636,8 @@ def adapted_provenance(base_path: Path, base_meta: dict, scene_root: Path, setti
             "base_sha256": sha256_file(base_path),
             "settings": settings.to_dict(),
             "report": report.to_dict(),
+            "outcome": report.outcome,
+            "guard_message": report.message,
             "ground_truth_used": False,
             "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         },
@@ -514,428 +645,45 @@ def adapted_provenance(base_path: Path, base_meta: dict, scene_root: Path, setti
     }
 
 
+ADAPTED_FILE = "adapted.safetensors"
+"""The adapted weights ``predict --adapt offline`` writes into its output folder (with their provenance)."""
+
+
+def adapt_for_predict(cfg, model, weights_path: Path, meta: dict, size: tuple[int, int], folder: Path,
+                      log: Callable[[str], None] = print) -> AdaptReport:
+    """``predict --adapt offline``: adapt ``model`` in place to ``cfg.scene`` with the guard (the
+    :class:`AdaptSettings` defaults, ``--measurement-frames``, ``--adapt-force``) and write the weights it ends with
+    to ``folder / ADAPTED_FILE`` (``folder`` is predict's temporary output folder: the file appears with the other
+    outputs or not at all). The model is adapted in float32 and handed back in its own dtype.
+
+    Returns:
+        The adaptation's report.
+    """
+    from videomvs.weights import save_weights
+
+    scene = load_scene_without_depth(cfg.scene, max_frames=cfg.max_frames)
+    dtype = next(model.parameters()).dtype
+    model.float()
+    settings = AdaptSettings(measurement_frames=cfg.measurement_frames, force=cfg.adapt_force)
+    report = adapt_model(model, scene, settings, network_size=size, crop=cfg.crop, progress=cfg.progress, log=log)
+    save_weights(model, folder / ADAPTED_FILE,
+                 provenance=adapted_provenance(weights_path, meta, cfg.scene, settings, report, size))
+    model.to(dtype)
+    return report
+
+
 # ----------------------------------------------------------------------------------------------------------
-# online adaptation
+# online adaptation lives in videomvs.adapt_online; its names are served from here too (imported on first use, so
+# that either module can be imported first)
 
-@dataclass
-class OnlineAdaptSettings:
-    """What online adaptation does per keyframe."""
-
-    params: ParamSet = "decoder-cell"
-    """Which parameters learn (:func:`select_parameters`)."""
-    lr: float = 1e-4
-    """Adam learning rate (peak, see ``warmup`` and ``decay``; 3e-4, chosen for the v1 weights, broke 4 of 14
-    tuning scenes with the v3 weights)."""
-    steps: int = 1
-    """Adam steps per adapted keyframe (after predicting it)."""
-    every: int = 1
-    """Adapt on every N-th keyframe only (1 = each keyframe): the cost per keyframe falls by N."""
-    redecode: bool = True
-    """After the update, decode the keyframe again with the updated cell and decoder (``decoder-cell`` only, from
-    its captured encoder outputs): its own update then improves its output, which is returned after the update
-    (on the HoloLens prefix abs-rel 0.1889 against 0.2063 without, for ≈ 25 ms more per keyframe)."""
-    replay: int = 0
-    """Earlier keyframes (drawn from the last ``memory``) added to each update's loss: the update then does not
-    follow the current view alone. Off by default: with ``anchor`` it gained about as much on the tuning scenes
-    and each replayed keyframe costs one more forward and backward pass."""
-    memory: int = 30
-    """Recent keyframe samples kept for ``replay`` (images, cached features, poses, start state)."""
-    warmup: int = 20
-    """Updates of linear learning-rate warm-up (1 = none). Adam's first steps move every weight by about the
-    learning rate, and without a warm-up they spoiled the first keyframes of some tuning scenes."""
-    decay: float = 0.0
-    """The learning rate after u updates is ``lr / (1 + u / decay)``; 0 = constant (the default: ``anchor``
-    is what keeps long sequences from drifting)."""
-    anchor: float = 0.2
-    """Pull towards the base weights: before each keyframe's update the weights become ``base + (1 − anchor) ×
-    (weights − base)``. 0 = free running (the updates accumulate); 1 = every keyframe starts again from the base
-    weights, so that each update (and the re-decode) serves its own keyframe only and nothing can drift."""
-    base_check: bool = True
-    """Before each update, score the keyframe (not yet trained on) with the base weights as well: when they give
-    a lower self-supervised loss than the adapted ones, the adaptation is hurting this scene, so the weights go
-    back to the base ones (Adam's moments reset) and the keyframe is not stepped on. Costs one more cell, decoder
-    and loss forward per keyframe, without gradients."""
-    accept_check: bool = False
-    """After the update, score the re-decoded keyframe (``redecode``) with the same loss: when the step raised its
-    loss, the step is undone (the weights before it are put back) and the keyframe's first prediction is returned.
-    Costs one loss evaluation without gradients per keyframe."""
-    base_margin: float = 0.0
-    """The base weights must be better by this fraction of the loss to trigger ``base_check``'s reset."""
-    loss: SelfSupWeights = field(default_factory=SelfSupWeights)
-    """Loss weights."""
-    spike_factor: float = 3.0
-    """A keyframe whose loss exceeds this × the median of the recent ones restores the last good weights."""
-    spike_window: int = 20
-    """Number of recent losses whose median the guard compares with."""
-    spike_warmup: int = 5
-    """Keyframes before the guard starts comparing."""
-    grad_clip: float = 1.0
-    """Gradient-norm clipping."""
-    amp: AmpMode = "auto"
-    """Autocast of the update's convolutions (``bf16`` ≈ 2× faster decoder backward on CPUs with AMX); the
-    prediction itself stays in the predictor's dtype."""
-
-    def to_dict(self) -> dict:
-        d = dataclasses.asdict(self)
-        d["loss"] = self.loss.to_dict()
-        return d
+_ONLINE_NAMES = ("OnlineAdaptSettings", "OnlineAdaptStats", "OnlineAdapter", "online_lr", "check_predict_adapt",
+                 "online_adapter_for")
 
 
-def online_lr(settings: OnlineAdaptSettings, updates: int) -> float:
-    """The learning rate of update number ``updates`` (0-based): linear warm-up, then ``lr / (1 + u / decay)``."""
-    lr = settings.lr * min(1.0, (updates + 1) / max(settings.warmup, 1))
-    return lr / (1.0 + updates / settings.decay) if settings.decay > 0 else lr
+def __getattr__(name: str) -> Any:
+    """``from videomvs.adapt import OnlineAdapter`` (and the other online names) from :mod:`videomvs.adapt_online`."""
+    if name in _ONLINE_NAMES:
+        from videomvs import adapt_online
 
-
-@dataclass
-class OnlineAdaptStats:
-    """Counters of an online run: updates made, weights restored by the guard, and each keyframe's loss."""
-
-    updates: int = 0
-    restores: int = 0
-    resets: int = 0
-    """Returns to the base weights by ``base_check``."""
-    rejected: int = 0
-    """Steps undone by ``accept_check``."""
-    seconds: float = 0.0
-    losses: list[float] = field(default_factory=list)
-    base_losses: list[float] = field(default_factory=list)
-    """The base weights' loss of each checked keyframe (``base_check``)."""
-
-    def to_dict(self) -> dict:
-        return {"updates": self.updates, "restores": self.restores, "resets": self.resets, "rejected": self.rejected,
-                "seconds": round(self.seconds, 3),
-                "mean_loss_first_quarter": _quarter_mean(self.losses, 0),
-                "mean_loss_last_quarter": _quarter_mean(self.losses, 3)}
-
-
-def _quarter_mean(values: Sequence[float], quarter: int) -> float | None:
-    n = len(values)
-    part = list(values[quarter * n // 4:(quarter + 1) * n // 4]) if n >= 4 else list(values)
-    return float(np.mean(part)) if part else None
-
-
-@dataclass
-class _OnlineSample:
-    """One keyframe of the stream for an online update (normal tensors copied from the predictor's buffer)."""
-
-    image_b3hw: torch.Tensor
-    world_T_cam: torch.Tensor
-    K_b33: torch.Tensor
-    src_images: list[torch.Tensor]
-    src_poses: list[torch.Tensor]
-    state: Any
-    rgb_b3hw: torch.Tensor | None = None
-    """The keyframe as RGB in 0..1 (loss input)."""
-    src_rgb: list[torch.Tensor] = field(default_factory=list)
-    """The measurement frames as RGB in 0..1."""
-    identity: torch.Tensor | None = None
-    """The auto-mask's unwarped error (:func:`videomvs.train.selfsup.identity_error`), computed once."""
-    encoded: tuple[list[torch.Tensor], torch.Tensor] | None = None
-    """(skips, bottleneck) of the frozen encoder (``decoder-cell``), computed once."""
-
-
-def _detached_clone(x: torch.Tensor) -> torch.Tensor:
-    """A normal (autograd-usable) copy of a tensor made under inference mode."""
-    return x.detach().clone()
-
-
-class OnlineAdapter:
-    """:class:`~videomvs.online.OnlineDepthPredictor` that adapts its network while it streams.
-
-    :meth:`step` has the predictor's signature: the frame is predicted first (with the weights as they are), then,
-    for every ``every``-th keyframe, ``settings.steps`` Adam steps are taken on the self-supervised loss of that
-    keyframe (its measurement frames from the predictor's buffer, the warm recurrent state its prediction started
-    from) plus ``replay`` earlier keyframes drawn from a memory of the last ``memory`` ones; the next keyframes see
-    the updated weights. With ``decoder-cell`` the frozen part's outputs (features, cost volume, encoder skips and
-    bottleneck) are computed once per keyframe, so an update runs only the cell, the decoder and the loss. A loss
-    that is non-finite or above ``spike_factor`` × the median of the last ``spike_window`` ones is not stepped
-    on: the weights that gave the last healthy loss are restored and Adam's moments reset (after a non-finite loss
-    the fusion state is dropped too).
-
-    Args:
-        predictor: the predictor, unprepared (``float32-exact`` or ``float64``: the prepared ``float32`` and
-            ``bfloat16`` predictors run a folded copy of the network).
-        settings: the settings.
-    Raises:
-        ConfigError: a prepared (float32 / bfloat16) predictor, or bad settings.
-    """
-
-    def __init__(self, predictor, settings: OnlineAdaptSettings = OnlineAdaptSettings()) -> None:
-        if getattr(predictor, "precision", None) is not None and predictor.precision.prepared:
-            raise ConfigError(f"online adaptation needs the network as it is (dtype float32-exact or float64): "
-                              f"{predictor.precision.name} runs a folded copy of the network that cannot be trained")
-        if settings.steps < 0 or settings.every < 1 or settings.lr <= 0 or settings.spike_factor <= 1:
-            raise ConfigError("online adaptation needs steps >= 0, every >= 1, lr > 0 and spike_factor > 1")
-        if not 0.0 <= settings.anchor <= 1.0:
-            raise ConfigError(f"online adaptation needs 0 <= anchor <= 1, got {settings.anchor}")
-        self.predictor = predictor
-        self.settings = settings
-        self.model = predictor.model
-        self.params = select_parameters(self.model, settings.params)
-        self.frozen_features = settings.params == "decoder-cell"
-        self.optimizer = _adam(self.params, settings.lr)
-        self.recent: deque[float] = deque(maxlen=settings.spike_window)
-        self.stats = OnlineAdaptStats()
-        self._good = [p.detach().clone() for p in self.params]
-        self._base_model = None
-        if settings.base_check:  # a frozen copy of the starting weights, to score each keyframe with
-            self._base_model = copy.deepcopy(self.model).requires_grad_(False)
-            names = {id(p): name for name, p in self.model.named_parameters()}
-            frozen = dict(self._base_model.named_parameters())
-            self._base = [frozen[names[id(p)]].detach() for p in self.params]  # the same tensors, not a 2nd copy
-        elif settings.anchor > 0:
-            self._base = [p.detach().clone() for p in self.params]
-        else:
-            self._base = []
-        self._keyframes = 0
-        self.memory: deque[_OnlineSample] = deque(maxlen=settings.memory)
-        self._rng = np.random.default_rng(0)
-        from videomvs.train.objectives import make_objective
-
-        objective = make_objective(self.model, self.model.network_name,
-                                   amp_dtype=amp_dtype_for(settings.amp, predictor.device))
-        self._hooks = objective.hooks(torch.empty(0, device=predictor.device))  # the training step's precision
-
-    def __getattr__(self, name: str) -> Any:  # the predictor's attributes (state, buffer, last_event, …)
-        if name in ("predictor", "settings"):
-            raise AttributeError(name)
-        return getattr(self.predictor, name)
-
-    def step(self, image_rgb: np.ndarray, world_T_cam: np.ndarray | None, *, K_33: np.ndarray | None = None,
-             index: int | None = None, name: str | None = None):
-        """:meth:`videomvs.online.OnlineDepthPredictor.step`, then the adaptation steps for a keyframe."""
-        previous_state = self.predictor.state
-        with self._capturing_encoder() as encoded:
-            prediction = self.predictor.step(image_rgb, world_T_cam, K_33=K_33, index=index, name=name)
-        if prediction is None:
-            if self.predictor.last_event is KeyframeEvent.TRACKING_LOST:
-                self.memory.clear()
-            return None
-        sample = self._sample(previous_state, encoded[-1] if encoded else None)
-        self._keyframes += 1
-        if self.settings.steps > 0 and (self._keyframes - 1) % self.settings.every == 0:
-            start = time.perf_counter()
-            self._pull_to_base()
-            updated, resets = False, self.stats.resets
-            for _ in range(self.settings.steps):
-                if not self._adapt_once(sample):
-                    break
-                updated = True
-            updated = updated or self.stats.resets > resets  # a reset to the base weights changes the output too
-            if updated and self.settings.redecode and sample.encoded is not None:
-                prediction = self._redecode(prediction, sample, stepped=self.stats.resets == resets)
-            self.stats.seconds += time.perf_counter() - start
-        if self.settings.replay:
-            self.memory.append(sample)
-        return prediction
-
-    @torch.no_grad()
-    def _redecode(self, prediction, sample: _OnlineSample, *, stepped: bool = True):
-        """The keyframe's depth (and the fusion state it passes on) again, from its encoder outputs, with the
-        updated cell and decoder. With ``accept_check``, a step (``stepped``) that raised the keyframe's loss is
-        undone and ``prediction`` is returned as it was."""
-        model, image, K, pose = self.model, sample.image_b3hw, sample.K_b33, sample.world_T_cam
-        skips, bottom = sample.encoded
-        hidden = cell = None
-        if self.predictor.is_fusion:
-            hidden, cell, _ = model.fuse(bottom, sample.state, pose, K, tuple(image.shape[-2:]))
-            bottom = hidden
-        decoded = model.decode(image, skips, bottom.to(skips[0].dtype))
-        if self.settings.accept_check and stepped and self.stats.losses:
-            if not float(self._keyframe_loss(sample, decoded.inverse_depths)) <= self.stats.losses[-1]:
-                self._load_params(self._good)  # the step made this keyframe worse: undo it (Adam's moments stay)
-                self.stats.rejected += 1
-                return prediction
-        depth = decoded.depth_full
-        if self.predictor.is_fusion:
-            from videomvs.models import FusionState
-
-            self.predictor.state = FusionState(hidden=hidden, cell=cell, depth_b1hw=depth.to(K.dtype),
-                                               world_T_cam=pose)
-        return dataclasses.replace(prediction, depth_hw=depth[0, 0].float().cpu().numpy())
-
-    @contextlib.contextmanager
-    def _capturing_encoder(self):
-        """With ``decoder-cell``: keep what the prediction's encoder returns (skips, bottleneck), so that the update
-        need not run the frozen part again. Yields the list the outputs are appended to."""
-        captured: list[tuple[list[torch.Tensor], torch.Tensor]] = []
-        if not self.frozen_features:
-            yield captured
-            return
-        encode = self.model.encode
-
-        def capture(features, cost_volume_bdhw):
-            out = encode(features, cost_volume_bdhw)
-            captured.append(out)
-            return out
-
-        self.model.encode = capture  # an instance attribute shadowing the method, removed below
-        try:
-            yield captured
-        finally:
-            del self.model.encode
-
-    def _sample(self, previous_state, encoded=None) -> _OnlineSample:
-        """The newest keyframe, its measurement frames and the state its prediction started from (copies).
-
-        Args:
-            previous_state: the fusion state the keyframe's prediction started from.
-            encoded: the (skips, bottleneck) the prediction computed (``decoder-cell``), else recomputed here.
-        """
-        from videomvs.models import FusionState
-
-        predictor = self.predictor
-        key = predictor.buffer.newest().payload
-        measurements = [m.payload for m in predictor.buffer.measurement_frames(predictor.n_measurement)]
-        state = None
-        if previous_state is not None and predictor.is_fusion:
-            state = FusionState(*(_detached_clone(t) for t in (previous_state.hidden, previous_state.cell,
-                                                                previous_state.depth_b1hw, previous_state.world_T_cam)))
-        sample = _OnlineSample(
-            image_b3hw=_detached_clone(key.image_b3hw), world_T_cam=_detached_clone(key.world_T_cam),
-            K_b33=_detached_clone(key.K_b33), src_images=[_detached_clone(m.image_b3hw) for m in measurements],
-            src_poses=[_detached_clone(m.world_T_cam) for m in measurements], state=state)
-        dtype = sample.K_b33.dtype
-        sample.rgb_b3hw = denormalize_image(sample.image_b3hw.to(dtype))
-        sample.src_rgb = [denormalize_image(src.to(dtype)) for src in sample.src_images]
-        if self.settings.loss.automask:
-            sample.identity = identity_error(sample.rgb_b3hw, sample.src_rgb, self.settings.loss.ssim_alpha)
-        if self.frozen_features and encoded is not None:  # the prediction's own encoder outputs
-            skips, bottom = encoded
-            sample.encoded = ([_detached_clone(t) for t in skips], _detached_clone(bottom))
-        elif self.frozen_features:  # features, FPN and encoder do not learn: their outputs are computed once
-            model = self.model
-            with torch.no_grad():
-                features = model.features(sample.image_b3hw)
-                cost = model.cost_volume(features[0], [_detached_clone(m.half_features) for m in measurements],
-                                         sample.world_T_cam, sample.src_poses, sample.K_b33)
-                sample.encoded = model.encode(features, cost.to(features[0].dtype))
-        return sample
-
-    def _sample_loss(self, sample: _OnlineSample, model: nn.Module | None = None) -> torch.Tensor:
-        """Self-supervised loss of one keyframe sample with the current weights (differentiable), or with
-        ``model``'s."""
-        model = self.model if model is None else model
-        image, K, pose = sample.image_b3hw, sample.K_b33, sample.world_T_cam
-        if sample.encoded is not None:  # decoder-cell: only the recurrent cell and the decoder run
-            skips, bottom = sample.encoded
-            if self.predictor.is_fusion:
-                bottom, _, _ = model.fuse(bottom, sample.state, pose, K, tuple(image.shape[-2:]))
-            with self._hooks.convs():
-                inverse_depths = model.decode(image, skips, bottom.to(skips[0].dtype)).inverse_depths
-        else:
-            with self._hooks.convs():
-                features = model.features(image)
-                src_halves = [model.features(src)[0] for src in sample.src_images]
-            inverse_depths = model.step(features, src_halves, pose, sample.src_poses, K, image, sample.state,
-                                        hooks=self._hooks).depth.inverse_depths
-        return self._keyframe_loss(sample, inverse_depths)
-
-    def _keyframe_loss(self, sample: _OnlineSample, inverse_depths: list[torch.Tensor]) -> torch.Tensor:
-        """:func:`~videomvs.train.selfsup.selfsup_loss` of the keyframe's predicted inverse depths (all scales)."""
-        K = sample.K_b33
-        src_T_refs = [geometry.relative_pose(p, sample.world_T_cam) for p in sample.src_poses]
-        loss, _ = selfsup_loss(sample.rgb_b3hw, sample.src_rgb, [inv.to(K.dtype) for inv in inverse_depths],
-                               src_T_refs, K, self.settings.loss, identity_error_b1hw=sample.identity)
-        return loss
-
-    def _adapt_once(self, sample: _OnlineSample) -> bool:
-        """One guarded Adam step on ``sample`` and ``replay`` earlier keyframes; False when the base check or the
-        loss-spike guard put other weights back instead."""
-        s = self.settings
-        base_value = None
-        if s.base_check:
-            with torch.no_grad():
-                base_value = float(self._sample_loss(sample, self._base_model))
-            self.stats.base_losses.append(base_value)
-        loss = self._sample_loss(sample)
-        value = float(loss.detach())  # the guard watches the current keyframe
-        if base_value is not None and math.isfinite(value) and base_value < (1.0 - s.base_margin) * value:
-            self.reset_to_base()
-            self.stats.losses.append(base_value)
-            self.recent.append(base_value)
-            return False
-        spike = not math.isfinite(value) or (
-            len(self.recent) >= s.spike_warmup and value > s.spike_factor * statistics.median(self.recent))
-        self.stats.losses.append(value)
-        if spike:
-            self.restore_last_good()
-            if not math.isfinite(value):
-                self.predictor.state = None  # a state made by broken weights is not worth keeping
-            return False
-        self._good = [p.detach().clone() for p in self.params]
-        self.recent.append(value)
-        if self.settings.replay and self.memory:
-            picks = self._rng.choice(len(self.memory), size=min(self.settings.replay, len(self.memory)), replace=False)
-            for k in picks:
-                loss = loss + self._sample_loss(self.memory[int(k)])
-            loss = loss / (1 + len(picks))
-        for group in self.optimizer.param_groups:
-            group["lr"] = online_lr(s, self.stats.updates)
-        self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(self.params, s.grad_clip)
-        self.optimizer.step()
-        self.stats.updates += 1
-        return True
-
-    @torch.no_grad()
-    def _pull_to_base(self) -> None:
-        """``weights ← base + (1 − anchor)·(weights − base)`` (nothing when ``anchor`` is 0)."""
-        a = self.settings.anchor
-        if a == 0.0:
-            return
-        for p, base in zip(self.params, self._base):
-            p.copy_(base) if a == 1.0 else p.lerp_(base, a)
-
-    @torch.no_grad()
-    def _load_params(self, values: Sequence[torch.Tensor]) -> None:
-        """Copy ``values`` into the trainable parameters (same order)."""
-        for p, value in zip(self.params, values):
-            p.copy_(value)
-
-    def reset_to_base(self) -> None:
-        """Put back the base weights (the ones the stream started with) and reset Adam's moments."""
-        self._load_params(self._base)
-        self._good = list(self._base)  # read only: the next healthy step replaces the list
-        self.optimizer = _adam(self.params, self.settings.lr)
-        self.stats.resets += 1
-
-    def restore_last_good(self) -> None:
-        """Put back the weights of the last keyframe whose loss passed the guard and reset Adam's moments."""
-        self._load_params(self._good)
-        self.optimizer = _adam(self.params, self.settings.lr)
-        self.stats.restores += 1
-
-
-def check_predict_adapt(cfg) -> None:
-    """``predict --adapt online``: refuse the options it does not work with, before any output exists.
-
-    Raises:
-        ConfigError: with ``--keyframes`` (bulk mode), ``--dtype bfloat16``, ``--backend onnxruntime``, a
-            non-positive ``--adapt-lr`` or ``--adapt-every`` below 1.
-    """
-    if cfg.adapt not in ("off", "online"):
-        raise ConfigError(f"--adapt must be off or online, got {cfg.adapt!r}")
-    if cfg.keyframes is not None:
-        raise ConfigError("--adapt online streams the scene through the online keyframe buffer: leave --keyframes out")
-    if cfg.dtype == "bfloat16":
-        raise ConfigError("--adapt online needs --dtype auto, float32 or float64 (bfloat16 runs a folded copy of the "
-                          "network that cannot be trained; auto and float32 run the network as it is, float32-exact, "
-                          "with --adapt online); its updates use bf16 autocast where the CPU has it")
-    if getattr(cfg, "backend", "torch") != "torch":
-        raise ConfigError("--adapt online trains the PyTorch network: it needs --backend torch")
-    if not cfg.adapt_lr > 0 or cfg.adapt_every < 1 or cfg.adapt_steps < 1 or cfg.adapt_warmup < 1:
-        raise ConfigError("--adapt-lr must be positive, --adapt-every, --adapt-steps and --adapt-warmup at least 1")
-    if not 0.0 <= cfg.adapt_anchor <= 1.0:
-        raise ConfigError(f"--adapt-anchor must be between 0 and 1, got {cfg.adapt_anchor}")
-
-
-def online_adapter_for(predictor, cfg) -> OnlineAdapter:
-    """The :class:`OnlineAdapter` of ``predict --adapt online --adapt-params --adapt-lr --adapt-every
-    --adapt-steps``."""
-    return OnlineAdapter(predictor, OnlineAdaptSettings(params=cfg.adapt_params, lr=cfg.adapt_lr,
-                                                        every=cfg.adapt_every, steps=cfg.adapt_steps,
-                                                        anchor=cfg.adapt_anchor, warmup=cfg.adapt_warmup,
-                                                        base_check=cfg.adapt_base_check))
+        return getattr(adapt_online, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -5,6 +5,12 @@ them) with losses that need no depth: photometric reprojection of the measuremen
 predicted depth and the known poses, and edge-aware smoothness (:mod:`videomvs.adapt`, :mod:`videomvs.train.selfsup`,
 ``docs/adaptation.md``). The scene's ``depth/`` folder is never opened. Then ``videomvs predict SCENE --weights
 ADAPTED.safetensors``.
+
+A guard that needs no ground truth holds out blocks of keyframes, scores them at step 0 (the base weights) and every
+--guard-every steps, and keeps the best weights it saw (:mod:`videomvs.adapt_guard`): when the adapted weights do
+not beat the base ones on the held-out keyframes, the base weights are written, and one line and the provenance say
+so (``--force`` keeps the last weights). The steps scale with the scene (--steps-per-window, --time-budget,
+--short-budget), and scenes below the floor (--min-keyframes) are not adapted.
 """
 
 from __future__ import annotations
@@ -23,7 +29,9 @@ class AdaptConfig:
     """Adapt weights to SCENE from its images and poses alone (self-supervised; the ground truth is never read).
 
     Writes ADAPTED.safetensors (atomically), whose provenance records the base weights (path and SHA-256), the scene,
-    the settings and loss weights, the steps, the loss before and after, the wall time and the date. Run it at the
+    the settings and loss weights, the steps, the loss before and after, the guard's checks and decision, the wall
+    time and the date. When the guard finds no weights better than the base ones on its held-out keyframes (or the
+    scene is below the floor), the file holds the base weights and says so. Run it at the
     network's input size stored in the weights; then `videomvs predict SCENE --weights ADAPTED.safetensors`.
     """
 
@@ -36,14 +44,31 @@ class AdaptConfig:
     network: Literal["fusion", "pair"] | None = None
     """Network; default: the one stored in --weights, else fusion."""
     steps: int = 480
-    """Adam steps at most (one window of --subsequence consecutive keyframes each); --time-budget may stop them
-    earlier. On the 373-frame HoloLens scene, 2 threads: all 480 fit in 5 minutes on a 2-core AMX Xeon (bf16, 294
+    """Adam steps at most (one window of --subsequence consecutive keyframes each); --steps-per-window and
+    --time-budget may give fewer. On the 373-frame HoloLens scene, 2 threads: all 480 fit in 5 minutes on a 2-core AMX Xeon (bf16, 294
     s); on a 2-core AVX2-only AMD EPYC (float32 channels-last, 0.73 s per step) the budget stops them at about 390
     (docs/adaptation.md)."""
     time_budget: float | None = 290.0
     """Wall-clock budget of the run in seconds (frames loaded, losses measured and steps): the steps stop when the
     next one and the final loss measurement would not fit, whatever the CPU; the log and the provenance say so.
     Pass a large value for exactly --steps steps."""
+    steps_per_window: float = 16.0
+    """Steps per training window (0 = always --steps): short scenes get fewer steps."""
+    short_budget: float | None = 45.0
+    """Time budget in seconds of scenes with at most 25 keyframes (instead of --time-budget)."""
+    min_keyframes: int = 10
+    """The floor: scenes with fewer keyframes are not adapted (the base weights are written, with the reason)."""
+    guard: bool = True
+    """Hold out keyframes and keep the best weights seen on them, the base weights included (--no-guard: the
+    last weights, unchecked)."""
+    guard_every: int = 10
+    """Steps between the guard's checks of the held-out keyframes."""
+    guard_max_scale: float = 0.1
+    """Largest |log median(D / D_base)| of the held-out keyframes' predictions for weights to be kept."""
+    guard_max_change: float = 0.25
+    """Largest mean per-pixel |D - D_base| / D_base of the held-out keyframes' predictions for weights to be kept."""
+    force: bool = False
+    """Write the last weights even when the guard judged earlier ones, or the base weights, better."""
     lr: float = 5e-5
     """Adam learning rate (after a 10-step linear warm-up)."""
     params: Literal["all", "decoder-cell", "norm"] = "all"
@@ -91,10 +116,22 @@ def _is_adapted_weights(path: Path) -> bool:
         return False
 
 
+def settings_from(cfg: AdaptConfig, loss):
+    """The :class:`videomvs.adapt.AdaptSettings` of the command's options (``loss``: its loss weights)."""
+    from videomvs.adapt import AdaptSettings
+
+    return AdaptSettings(steps=cfg.steps, lr=cfg.lr, params=cfg.params, subsequence=cfg.subsequence,
+                         measurement_frames=cfg.measurement_frames, loss=loss, amp=cfg.amp, seed=cfg.seed,
+                         time_budget=cfg.time_budget, steps_per_window=cfg.steps_per_window,
+                         short_budget=cfg.short_budget, min_keyframes=cfg.min_keyframes, guard=cfg.guard,
+                         guard_every=cfg.guard_every, guard_max_scale=cfg.guard_max_scale,
+                         guard_max_change=cfg.guard_max_change, force=cfg.force)
+
+
 def run(cfg: AdaptConfig) -> int:
     import torch
 
-    from videomvs.adapt import AdaptSettings, adapt_model, adapted_provenance, load_scene_without_depth
+    from videomvs.adapt import adapt_model, adapted_provenance, load_scene_without_depth
     from videomvs.commands.predict import parse_size
     from videomvs.outputs import output_file, refuse_overlap
     from videomvs.train.selfsup import SelfSupWeights
@@ -107,8 +144,13 @@ def run(cfg: AdaptConfig) -> int:
         raise ConfigError("--steps, --subsequence and --measurement-frames must be at least 1")
     if not cfg.lr > 0:
         raise ConfigError(f"--lr must be positive, got {cfg.lr}")
-    if cfg.time_budget is not None and not cfg.time_budget > 0:
-        raise ConfigError(f"--time-budget must be a positive number of seconds, got {cfg.time_budget}")
+    for flag, value in (("--time-budget", cfg.time_budget), ("--short-budget", cfg.short_budget)):
+        if value is not None and not value > 0:
+            raise ConfigError(f"{flag} must be a positive number of seconds, got {value}")
+    if cfg.steps_per_window < 0 or cfg.min_keyframes < 1 or cfg.guard_every < 1:
+        raise ConfigError("--steps-per-window must be >= 0, --min-keyframes and --guard-every at least 1")
+    if not (cfg.guard_max_scale > 0 and cfg.guard_max_change > 0):
+        raise ConfigError("--guard-max-scale and --guard-max-change must be positive")
     if cfg.max_frames is not None and cfg.max_frames < 2:
         raise ConfigError(f"--max-frames must be at least 2, got {cfg.max_frames}")
     try:
@@ -129,13 +171,12 @@ def run(cfg: AdaptConfig) -> int:
             torch.set_num_threads(cfg.threads)
         model = load_weights(weights_path, device=cfg.device)
         print(f"weights: {describe_weights(weights_path, meta)}")
-        settings = AdaptSettings(steps=cfg.steps, lr=cfg.lr, params=cfg.params, subsequence=cfg.subsequence,
-                                 measurement_frames=cfg.measurement_frames, loss=loss, amp=cfg.amp, seed=cfg.seed,
-                                 time_budget=cfg.time_budget)
-        report = adapt_model(model, scene, settings, network_size=size, crop=cfg.crop, progress=cfg.progress)
-        provenance = adapted_provenance(weights_path, meta, cfg.scene, settings, report, size)
+        report = adapt_model(model, scene, settings_from(cfg, loss), network_size=size, crop=cfg.crop,
+                             progress=cfg.progress)
+        provenance = adapted_provenance(weights_path, meta, cfg.scene, settings_from(cfg, loss), report, size)
         save_weights(model, tmp, provenance=provenance)
-    print(f"wrote {cfg.out} ({report.steps} steps in {report.seconds:.0f} s; self-supervised loss "
-          f"{report.loss_before:.4f} -> {report.loss_after:.4f}); predict with: videomvs predict {cfg.scene} "
-          f"--weights {cfg.out} --out DIR")
+    what = {"base": "the base weights (the guard fired)", "refused": "the base weights (not adapted)"}
+    print(f"wrote {cfg.out}: {what.get(report.outcome, 'adapted weights')} ({report.steps} steps in "
+          f"{report.seconds:.0f} s; self-supervised loss {report.loss_before:.4f} -> {report.loss_after:.4f}); "
+          f"predict with: videomvs predict {cfg.scene} --weights {cfg.out} --out DIR")
     return 0

@@ -83,8 +83,10 @@ class PredictConfig:
     onnx: Path | None = None
     """Folder written by ``videomvs export-onnx`` (with --backend onnxruntime). Its network, network size and weights
     are used; --network, --size and --weights, when given, must match them."""
-    adapt: Literal["off", "online"] = "off"
-    """online: adapt the network to the scene while streaming, self-supervised (photometric reprojection of the
+    adapt: Literal["off", "online", "offline"] = "off"
+    """offline: first adapt the weights to the scene as `videomvs adapt` does (self-supervised, guarded by
+    held-out keyframes: the base weights are kept when adaptation does not beat them there), write them to
+    DIR/adapted.safetensors with their provenance, then predict with them. online: adapt the network to the scene while streaming, self-supervised (photometric reprojection of the
     measurement frames; no ground truth): each keyframe is predicted, the weights are pulled part of the way back
     to the base weights (--adapt-anchor), the keyframe is scored with the base weights too (they come back when
     they do better, --adapt-base-check), an Adam step is taken on the keyframe, and it is decoded again with the
@@ -107,9 +109,13 @@ class PredictConfig:
     """With --adapt online: adapt on every N-th keyframe (N > 1 lowers the cost per keyframe)."""
     adapt_steps: int = 1
     """With --adapt online: Adam steps per adapted keyframe (2 adapts more, at about twice the cost)."""
+    adapt_force: bool = False
+    """With --adapt offline: keep the last adapted weights even when the guard judged other ones (or the base
+    weights) better on its held-out keyframes."""
 
 
-PREDICT_OUTPUTS = ("predictions.npz", "depth", "preview", "keyframes.txt", "config.json", "metrics.json")
+PREDICT_OUTPUTS = ("predictions.npz", "depth", "preview", "keyframes.txt", "config.json", "metrics.json",
+                   "adapted.safetensors")
 """Top-level names ``videomvs predict`` writes into --out (replaced as a whole by each run)."""
 
 _DEPTH_RAW = ".depth.f32"
@@ -149,7 +155,8 @@ def run(cfg: PredictConfig) -> int:
     if cfg.rerun is not None:
         print(f"wrote {cfg.rerun}")
     print(f"wrote {cfg.out}/predictions.npz, depth/, preview/, keyframes.txt, config.json"
-          + (", metrics.json" if summary["metrics"] else ""))
+          + (", metrics.json" if summary["metrics"] else "")
+          + (", adapted.safetensors" if cfg.adapt == "offline" else ""))
     return 0
 
 
@@ -186,6 +193,10 @@ def _predict_into(cfg: PredictConfig, folder: Path, rerun_path: Path | None) -> 
         size = parse_size(cfg.size or default_input_size(meta))
         model = load_weights(weights_path, device=cfg.device, dtype=full_dtype(precision.dtype))
         print(f"weights: {describe_weights(weights_path, meta)}")
+        if cfg.adapt == "offline":  # adapted (guarded) first; the file goes into the output folder
+            from videomvs.adapt import adapt_for_predict
+
+            offline = adapt_for_predict(cfg, model, weights_path, meta, size, folder)
         announce_precision(precision)
     predictor = OnlineDepthPredictor(
         model, scene.K, scene.image_size, network_size=size, n_measurement=cfg.measurement_frames, crop=cfg.crop,
@@ -238,6 +249,8 @@ def _predict_into(cfg: PredictConfig, folder: Path, rerun_path: Path | None) -> 
             resolved["precision"] = precision_record(precision)
         if cfg.backend == "onnxruntime":
             resolved["onnx_manifest"] = {k: v for k, v in model.manifest.to_dict().items() if k != "graphs"}
+        if cfg.adapt == "offline":
+            resolved["offline_adaptation"] = {"file": "adapted.safetensors", **offline.to_dict()}
         if stepper is not predictor:
             resolved["online_adaptation"] = {"settings": stepper.settings.to_dict(), **stepper.stats.to_dict()}
         from videomvs.io_utils import write_json_atomic
