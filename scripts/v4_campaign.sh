@@ -1,0 +1,184 @@
+#!/usr/bin/env bash
+# The v4 campaign, step 3: the ablation of issue 26 (TRAINING.md, "v4 campaign: plan and rules").
+#
+#   scripts/v4_campaign.sh [val|pair|fusion|eval|summary|all]      (default: all; run from the repository root)
+#
+# Idempotent: a finished arm (RUN/.done) is skipped, a partial one is resumed with --resume from its newest
+# checkpoint (a run killed before its first checkpoint starts again), a finished evaluation is not redone. One
+# core: every command runs with --threads 1 --data.workers 1. Everything goes under $V4_ROOT (runs/v4).
+#
+# Environment:
+#   V4_ROOT          output folder (default runs/v4)
+#   V4_STEPS_SCALE   multiplies every step count (smoke test: 0.01)
+#   V4_TRAIN_SCENES  training scenes per arm (default 40, as v3)
+#   V4_FRAMES        frames per training scene (default 240) and V4_VAL_FRAMES per validation scene (default 120)
+#   V4_VAL_SEEDS     validation seeds per world (default 4)
+#   V4_ARMS          only these arms (space-separated names; default all)
+#   V4_AMP           --amp of every run (default auto: bf16 on CPUs with native bf16, as v3 ran; else float32)
+#   VIDEOMVS, PYTHON the CLI and the interpreter (default .venv/bin/videomvs, .venv/bin/python)
+set -euo pipefail
+
+ROOT=${V4_ROOT:-runs/v4}
+SCALE=${V4_STEPS_SCALE:-1}
+TRAIN_SCENES=${V4_TRAIN_SCENES:-40}
+FRAMES=${V4_FRAMES:-240}
+VAL_FRAMES=${V4_VAL_FRAMES:-120}
+VAL_SEEDS=${V4_VAL_SEEDS:-4}
+VM=${VIDEOMVS:-.venv/bin/videomvs}
+PY=${PYTHON:-.venv/bin/python}
+ALL_OPTIONS="clutter photo_surfaces glossy lighting handheld wide_fov sensor rolling_shutter"
+
+# pair arms: name -> world options (the v3 recipe otherwise; same seeds, so the same data order)
+declare -A PAIR_ARMS=(
+  [pair-v3]=""
+  [pair-clutter]="clutter"
+  [pair-surfaces]="photo_surfaces"
+  [pair-camera]="handheld wide_fov sensor rolling_shutter"
+  [pair-light]="glossy lighting"
+  [pair-all]="$ALL_OPTIONS"
+)
+PAIR_ORDER="pair-v3 pair-clutter pair-surfaces pair-camera pair-light pair-all"
+# fusion arms (from pair-v3's best checkpoint, v3 world): stage steps cell_decoder fpn_encoder everything cell_finetune
+declare -A FUSION_ARMS=(
+  [fusion-v3-stages]="21 21 206 52"     # v3's proportions (60/60/600/150 of 870) at 300 steps
+  [fusion-paper-stages]="7 7 279 7"     # the paper's (25k/25k/950k/25k) at 300 steps
+)
+FUSION_ORDER="fusion-v3-stages fusion-paper-stages"
+
+steps() { "$PY" -c "import sys; print(max(1, round(float(sys.argv[1]) * float(sys.argv[2]))))" "$1" "$SCALE"; }
+wanted() { [ -z "${V4_ARMS:-}" ] || [[ " $V4_ARMS " == *" $1 "* ]]; }
+log() { echo "[v4 $(date +%H:%M:%S)] $*"; }
+
+DATA=(--data.synthetic-frames "$FRAMES" --data.synthetic-fps 10 --data.cache-frames 5000 --data.workers 1
+      --data.world rooms --data.synthetic-train "$TRAIN_SCENES" --data.val-split "$ROOT/val/val.txt")
+COMMON=(--preset small --threads 1 --amp "${V4_AMP:-auto}" --arch.backbone efficientnet-lite0 --cost-loss-weight 1.0
+        --preview-every 0 --no-progress --seed 0)
+
+# validation set: VAL_SEEDS held-out rooms scenes with the v3 world and the same seeds with every option on
+make_val() {
+  mkdir -p "$ROOT/val"
+  local list="$ROOT/val/val.txt.tmp"
+  : > "$list"
+  for k in $(seq 0 $((VAL_SEEDS - 1))); do
+    local seed=$((1000100 + k))
+    for world in v3world allworld; do
+      local dir="$ROOT/val/$world/seed$seed"
+      if [ ! -f "$dir/poses.txt" ]; then
+        local opts=()
+        [ "$world" = allworld ] && opts=(--world-options $ALL_OPTIONS)
+        log "validation scene $dir"
+        "$VM" synth --world rooms --seed "$seed" --frames "$VAL_FRAMES" --size 320x256 "${opts[@]}" --out "$dir" \
+          --overwrite --no-progress
+      fi
+      echo "$world/seed$seed" >> "$list"
+    done
+  done
+  mv "$list" "$ROOT/val/val.txt"
+}
+
+# train RUN ARGS...: fresh, resumed, or skipped when RUN/.done exists
+train() {
+  local run=$1; shift
+  if [ -f "$run/.done" ]; then log "$run: done, skipped"; return 0; fi
+  local resume=()
+  if compgen -G "$run/checkpoints/*.pt" > /dev/null; then
+    resume=(--resume); log "$run: resuming"
+  else
+    rm -rf "$run"; log "$run: starting"
+  fi
+  local t0=$SECONDS
+  "$VM" train "$@" --out "$run" "${resume[@]}"
+  echo "wall_s=$((SECONDS - t0)) cpu=$(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | xargs)" >> "$run/.done"
+}
+
+pair_arms() {
+  local n
+  n=$(steps 300)
+  for arm in $PAIR_ORDER; do
+    wanted "$arm" || continue
+    local opts=()
+    [ -n "${PAIR_ARMS[$arm]}" ] && opts=(--data.synthetic-options ${PAIR_ARMS[$arm]})
+    train "$ROOT/$arm" pair "${COMMON[@]}" --batch-size 8 --freeze-backbone-steps "$(steps 100)" \
+      --bn-recalibration-batches 10 "${DATA[@]}" "${opts[@]}" --data.val-samples 48 --steps "$n" --lr 4e-4 \
+      --lr-schedule cosine --warmup-steps "$(steps 30)" --val-every "$n" --ckpt-every "$(steps 50)"
+  done
+}
+
+fusion_arms() {
+  local init="$ROOT/pair-v3/checkpoints/best_all.pt"
+  [ -f "$init" ] || init="$ROOT/pair-v3"
+  for arm in $FUSION_ORDER; do
+    wanted "$arm" || continue
+    read -r a b c d <<< "${FUSION_ARMS[$arm]}"
+    local total
+    total=$(( $(steps "$a") + $(steps "$b") + $(steps "$c") + $(steps "$d") ))
+    train "$ROOT/$arm" fusion "${COMMON[@]}" --init-from "$init" --init-decoder --bn-recalibration-batches 20 \
+      --lr 2e-4 --lr-schedule cosine --warmup-steps "$(steps 10)" --finetune-lr 5e-5 "${DATA[@]}" \
+      --data.val-samples 24 --cell-decoder-steps "$(steps "$a")" --fpn-encoder-steps "$(steps "$b")" \
+      --everything-steps "$(steps "$c")" --cell-finetune-steps "$(steps "$d")" --batch-size 2 \
+      --val-every "$total" --ckpt-every "$(steps 50)"
+  done
+}
+
+# evaluate ARM NETWORK: export, score on the validation set, cost-volume reliance on the first two scenes per world
+evaluate() {
+  local arm=$1 network=$2 run="$ROOT/$1" out="$ROOT/eval/$1"
+  [ -f "$run/.done" ] || { log "$arm: not trained yet, no evaluation"; return 0; }
+  mkdir -p "$ROOT/weights" "$out"
+  local w="$ROOT/weights/$arm.safetensors"
+  if [ ! -f "$w" ]; then
+    local pick=()
+    [ "$network" = pair ] && pick=(--checkpoint best)
+    "$VM" export-weights "$run" "${pick[@]}" --out "$w" --note "v4 ablation arm $arm"
+  fi
+  if [ ! -f "$out/suite/study.md" ]; then
+    "$VM" evaluate-suite "$ROOT/val" --weights "$w" --network "$network" --dtype float32 --out "$out/suite"
+  fi
+  for world in v3world allworld; do
+    for k in 0 1; do
+      local seed=$((1000100 + k)) json="$out/pose_scale-$world-seed$((1000100 + k)).json"
+      [ -d "$ROOT/val/$world/seed$seed" ] || continue
+      [ -f "$json" ] || "$PY" benchmarks/pose_scale.py "$ROOT/val/$world/seed$seed" --weights "$w" \
+        --network "$network" --threads 1 --json "$json"
+    done
+  done
+}
+
+eval_all() {
+  for arm in $PAIR_ORDER; do wanted "$arm" && evaluate "$arm" pair; done
+  for arm in $FUSION_ORDER; do wanted "$arm" && evaluate "$arm" fusion; done
+  return 0
+}
+
+summary() {
+  "$PY" - "$ROOT" <<'EOF'
+import csv, glob, json, sys
+from pathlib import Path
+root = Path(sys.argv[1])
+print("| arm | abs-rel v3 world | abs-rel all-options world | δ<1.25 v3 / all | reliance (mean over the pose_scale scenes) |")
+print("|---|---|---|---|---|")
+for arm_dir in sorted((root / "eval").glob("*")):
+    tables = sorted(arm_dir.glob("suite/*/table1.csv"))
+    if not tables:
+        continue
+    rows = {r[0]: r[1:] for r in csv.reader(open(tables[0]))}
+    head = rows.get("metric") or rows.get("") or next(iter(rows.values()))
+    col = {name: i for i, name in enumerate(head)}
+    get = lambda metric, world: float(rows[metric][col[world]]) if metric in rows and world in col else float("nan")
+    rel = [json.load(open(p))["reliance"] for p in sorted(arm_dir.glob("pose_scale-*.json"))]
+    r = sum(rel) / len(rel) if rel else float("nan")
+    print(f"| {arm_dir.name} | {get('abs_rel', 'v3world'):.4f} | {get('abs_rel', 'allworld'):.4f} | "
+          f"{get('delta1', 'v3world'):.3f} / {get('delta1', 'allworld'):.3f} | {r:.3f} |")
+EOF
+}
+
+what=${1:-all}
+case "$what" in
+  val) make_val ;;
+  pair) make_val; pair_arms ;;
+  fusion) make_val; fusion_arms ;;
+  eval) eval_all ;;
+  summary) summary ;;
+  all) make_val; pair_arms; fusion_arms; eval_all; summary ;;
+  *) echo "usage: $0 [val|pair|fusion|eval|summary|all]" >&2; exit 2 ;;
+esac
