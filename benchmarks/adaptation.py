@@ -144,6 +144,7 @@ def measure_scene(name: str, path: Path, args) -> dict:
                                        redecode=args.online_redecode, anchor=args.online_anchor,
                                        decay=args.online_decay, warmup=args.online_warmup,
                                        base_check=args.online_base_check, accept_check=args.online_accept_check,
+                                       max_drift=args.online_max_drift,
                                        loss=SelfSupWeights(smoothness=args.smoothness, scales=args.online_scales))
         result["online"] = run_predictions(load_weights(weights), scored, size, settings, max_frames=args.max_frames)
         result["online"]["settings"] = settings.to_dict()
@@ -236,6 +237,7 @@ def main() -> int:
     ap.add_argument("--online-accept-check", action=argparse.BooleanOptionalAction,
                     default=OnlineAdaptSettings.accept_check)
     ap.add_argument("--online-scales", type=int, default=SelfSupWeights.scales)
+    ap.add_argument("--online-max-drift", type=float, default=OnlineAdaptSettings.max_drift)
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--merge", type=Path, nargs="*", default=None,
                     help="instead of measuring: merge the adaptation.json of these folders (runs split over cores, "

@@ -212,3 +212,19 @@ def test_predict_adapt_offline_reads_no_ground_truth(scene_dir, tmp_path, monkey
     shutil.copytree(scene_dir, scene, ignore=shutil.ignore_patterns("depth"))
     assert main(["predict", str(scene), "--out", str(tmp_path / "p"), "--adapt", "offline", "--no-progress"]) == 0
     assert (tmp_path / "p" / "adapted.safetensors").is_file()
+
+
+def test_online_drift_check_goes_back_to_the_base_weights(scene_dir):
+    """``max_drift``: a keyframe whose adapted depth drifted from the base weights' prediction beyond the bound
+    resets the weights to the base ones (a bound this small fires as soon as an update changed anything)."""
+    from videomvs.adapt import OnlineAdapter, OnlineAdaptSettings, load_scene_without_depth
+    from videomvs.online import OnlineDepthPredictor, predict_scene
+
+    _, _, model = _bundled_fusion()
+    scene = load_scene_without_depth(scene_dir, max_frames=24)
+    predictor = OnlineDepthPredictor(model, scene.K, scene.image_size, network_size=SIZE, dtype="float32-exact")
+    adapter = OnlineAdapter(predictor, OnlineAdaptSettings(amp="off", max_drift=1e-6, warmup=1, lr=1e-3))
+    predictions = list(predict_scene(adapter, scene, progress=False))
+    assert len(predictions) > 3 and adapter.stats.updates > 0
+    assert adapter.stats.drifts > 0 and adapter.stats.resets >= adapter.stats.drifts
+    assert adapter.stats.to_dict()["drifts"] == adapter.stats.drifts

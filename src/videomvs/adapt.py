@@ -353,8 +353,13 @@ class AdaptSettings:
     """Consecutive keyframes per held-out block (2: one pair for the consistency signal)."""
     guard_min_blocks: int = 2
     """Held-out blocks at least; a scene too short for them is refused."""
+    guard_max_blocks: int = 8
+    """Held-out blocks at most (a long scene keeps 16 held-out keyframes: checks stay cheap, training keeps the
+    rest)."""
     guard_every: int = 10
-    """Steps between guard checks (and one after the last step)."""
+    """Steps between guard checks (and one after the last step), at least; see ``guard_checks``."""
+    guard_checks: int = 16
+    """About this many checks at most: a long schedule checks every ``ceil(steps / guard_checks)`` steps."""
     guard_consistency_weight: float = 1.0
     """Weight of the held-out multi-view consistency (relative to the base's) in the guard's score, beside the
     held-out photometric loss (relative to the base's)."""
@@ -534,7 +539,7 @@ def adapt_model(model, scene, settings: AdaptSettings = AdaptSettings(), *, netw
                          "between two frames with valid poses); nothing to adapt to")
     keyframes = sum(len(s) for s in segments)
     split = split_holdout(segments, settings.subsequence, settings.guard_holdout_every if settings.guard else 0,
-                          settings.guard_block, settings.guard_min_blocks)
+                          settings.guard_block, settings.guard_min_blocks, settings.guard_max_blocks)
     schedule = plan_schedule(keyframes, split, settings)
     if schedule.refused:
         return _refused(keyframes, len(windows), schedule.refused, start, log)
@@ -588,7 +593,8 @@ def _adapt_frames(model, frames: SceneFrames, split, schedule, settings: AdaptSe
             f"{sum(len(b) for b in split.holdout)} held-out keyframes; {schedule.steps} steps at most in "
             f"{schedule.budget or math.inf:.0f} s; precision {_amp_line(settings.amp, amp_dtype, device)}; "
             f"loss before {loss_before:.4f}")
-        after = (lambda n: check(n) if checks_due(n, settings.guard_every) else False) if guard else None
+        every = max(settings.guard_every, math.ceil(schedule.steps / max(settings.guard_checks, 1)))
+        after = (lambda n: check(n) if checks_due(n, every) else False) if guard else None
         losses, stopped = _train_windows(objective, frames, split.train, params, settings, schedule.steps,
                                          progress, log, deadline, after)
         if guard is not None and state["last_check"] != len(losses) and losses:

@@ -40,9 +40,10 @@ class HoldoutSplit:
     """Held-out blocks of consecutive keyframes (each inside one tracking segment)."""
 
 
-def split_holdout(segments: Sequence[Sequence], window: int, every: int, block: int, minimum: int) -> HoldoutSplit:
+def split_holdout(segments: Sequence[Sequence], window: int, every: int, block: int, minimum: int,
+                  maximum: int | None = None) -> HoldoutSplit:
     """Hold out evenly spaced blocks of ``block`` consecutive keyframes: one per ``every`` keyframes, at least
-    ``minimum``; the training windows (``window`` keyframes, :func:`videomvs.adapt.make_windows`) come from the runs
+    ``minimum`` and at most ``maximum``; the training windows (``window`` keyframes, :func:`videomvs.adapt.make_windows`) come from the runs
     of at least 2 keyframes left between them. ``every`` 0 holds out nothing.
 
     Returns:
@@ -54,6 +55,8 @@ def split_holdout(segments: Sequence[Sequence], window: int, every: int, block: 
     flat = [(s, k) for s, seg in enumerate(segments) for k in seg]
     n = len(flat)
     count = max(minimum, n // every) if every > 0 else 0
+    if maximum is not None:
+        count = min(count, max(maximum, minimum))
     if count == 0 or count * (block + 2) > n:
         return HoldoutSplit(train=make_windows(segments, window), holdout=[])
     held: set[int] = set()

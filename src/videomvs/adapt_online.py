@@ -73,6 +73,10 @@ class OnlineAdaptSettings:
     """After the update, score the re-decoded keyframe (``redecode``) with the same loss: when the step raised its
     loss, the step is undone (the weights before it are put back) and the keyframe's first prediction is returned.
     Costs one loss evaluation without gradients per keyframe."""
+    max_drift: float = 0.0
+    """With ``base_check``: also go back to the base weights when the keyframe's predicted depth has drifted from the
+    base weights' prediction of it by more than this ``|log median(D / D_base)|`` (the offline guard's scale drift,
+    free here: both predictions are made anyway); 0 = off."""
     base_margin: float = 0.0
     """The base weights must be better by this fraction of the loss to trigger ``base_check``'s reset."""
     loss: SelfSupWeights = field(default_factory=SelfSupWeights)
@@ -111,6 +115,8 @@ class OnlineAdaptStats:
     """Returns to the base weights by ``base_check``."""
     rejected: int = 0
     """Steps undone by ``accept_check``."""
+    drifts: int = 0
+    """Of the ``resets``, those caused by the drift check (``max_drift``)."""
     seconds: float = 0.0
     losses: list[float] = field(default_factory=list)
     base_losses: list[float] = field(default_factory=list)
@@ -118,6 +124,7 @@ class OnlineAdaptStats:
 
     def to_dict(self) -> dict:
         return {"updates": self.updates, "restores": self.restores, "resets": self.resets, "rejected": self.rejected,
+                "drifts": self.drifts,
                 "seconds": round(self.seconds, 3),
                 "mean_loss_first_quarter": _quarter_mean(self.losses, 0),
                 "mean_loss_last_quarter": _quarter_mean(self.losses, 3)}
@@ -147,6 +154,13 @@ class _OnlineSample:
     """The auto-mask's unwarped error (:func:`videomvs.train.selfsup.identity_error`), computed once."""
     encoded: tuple[list[torch.Tensor], torch.Tensor] | None = None
     """(skips, bottleneck) of the frozen encoder (``decoder-cell``), computed once."""
+
+
+def _scale_drift(inverse: torch.Tensor, base_inverse: torch.Tensor) -> float:
+    """``|log median(D / D_base)|`` of two inverse-depth maps (``median(inv_base / inv)``)."""
+    ratio = (base_inverse.float() / inverse.float().clamp(min=1e-8)).flatten()
+    ratio = ratio[torch.isfinite(ratio) & (ratio > 0)]
+    return abs(math.log(float(ratio.median()))) if ratio.numel() else math.inf
 
 
 def _detached_clone(x: torch.Tensor) -> torch.Tensor:
@@ -203,6 +217,7 @@ class OnlineAdapter:
         else:
             self._base = []
         self._keyframes = 0
+        self._last_inverse: torch.Tensor | None = None  # the finest inverse depth of the last scored sample
         self.memory: deque[_OnlineSample] = deque(maxlen=settings.memory)
         self._rng = np.random.default_rng(0)
         from videomvs.train.objectives import make_objective
@@ -338,12 +353,15 @@ class OnlineAdapter:
                 bottom, _, _ = model.fuse(bottom, sample.state, pose, K, tuple(image.shape[-2:]))
             with self._hooks.convs():
                 inverse_depths = model.decode(image, skips, bottom.to(skips[0].dtype)).inverse_depths
+            self._last_inverse = inverse_depths[-1].detach()  # for the drift check
+            return self._keyframe_loss(sample, inverse_depths)
         else:
             with self._hooks.convs():
                 features = model.features(image)
                 src_halves = [model.features(src)[0] for src in sample.src_images]
             inverse_depths = model.step(features, src_halves, pose, sample.src_poses, K, image, sample.state,
                                         hooks=self._hooks).depth.inverse_depths
+        self._last_inverse = inverse_depths[-1].detach()  # for the drift check
         return self._keyframe_loss(sample, inverse_depths)
 
     def _keyframe_loss(self, sample: _OnlineSample, inverse_depths: list[torch.Tensor]) -> torch.Tensor:
@@ -359,13 +377,19 @@ class OnlineAdapter:
         loss-spike guard put other weights back instead."""
         s = self.settings
         base_value = None
+        base_inverse = None
         if s.base_check:
             with torch.no_grad():
                 base_value = float(self._sample_loss(sample, self._base_model))
+            base_inverse = self._last_inverse
             self.stats.base_losses.append(base_value)
         loss = self._sample_loss(sample)
         value = float(loss.detach())  # the guard watches the current keyframe
-        if base_value is not None and math.isfinite(value) and base_value < (1.0 - s.base_margin) * value:
+        drifted = s.max_drift > 0 and base_inverse is not None and _scale_drift(
+            self._last_inverse, base_inverse) > s.max_drift
+        self.stats.drifts += int(drifted)
+        if base_value is not None and math.isfinite(value) and (
+                drifted or base_value < (1.0 - s.base_margin) * value):
             self.reset_to_base()
             self.stats.losses.append(base_value)
             self.recent.append(base_value)
