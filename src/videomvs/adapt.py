@@ -360,13 +360,17 @@ class AdaptSettings:
     """Steps between guard checks (and one after the last step), at least; see ``guard_checks``."""
     guard_checks: int = 16
     """About this many checks at most: a long schedule checks every ``ceil(steps / guard_checks)`` steps."""
-    guard_consistency_weight: float = 1.0
+    guard_consistency_weight: float = 0.0
     """Weight of the held-out multi-view consistency (relative to the base's) in the guard's score, beside the
-    held-out photometric loss (relative to the base's)."""
-    guard_max_scale: float = 0.1
-    """Largest ``|log median(D / D_base)|`` of the held-out keyframes for weights to be kept (0.1 ≈ 10 % scale)."""
-    guard_max_change: float = 0.25
-    """Largest mean per-pixel ``|D − D_base| / D_base`` of the held-out keyframes for weights to be kept."""
+    held-out photometric loss (relative to the base's). 0: measured and recorded, not scored (on the guard scenes
+    a weight of 1 picked early, worse weights on a sensor-noise scene: docs/adaptation.md)."""
+    guard_max_scale: float | None = None
+    """Largest ``|log median(D / D_base)|`` of the held-out keyframes for weights to be kept (0.2 ≈ 22 % scale);
+    None = no bound (the guard scenes' best weights drifted up to 0.2 from the base: a bound of 0.2 cost 6 points
+    of mean gain there, docs/adaptation.md)."""
+    guard_max_change: float | None = None
+    """Largest mean per-pixel ``|D − D_base| / D_base`` of the held-out keyframes for weights to be kept; None = no
+    bound."""
     guard_min_gain: float = 0.0
     """Adapted weights must beat the base weights' score by this fraction to be kept."""
     guard_patience: int = 0
@@ -389,8 +393,10 @@ class AdaptSettings:
                            or self.guard_every < 1):
             raise ConfigError("the guard needs guard_block >= 2, guard_min_blocks, guard_holdout_every and "
                               "guard_every >= 1")
-        if not (self.guard_max_scale > 0 and self.guard_max_change > 0 and 0 <= self.guard_min_gain < 1):
-            raise ConfigError("guard_max_scale and guard_max_change must be positive, 0 <= guard_min_gain < 1")
+        bounds = [b for b in (self.guard_max_scale, self.guard_max_change) if b is not None]
+        if not (all(b > 0 for b in bounds) and 0 <= self.guard_min_gain < 1 and self.guard_consistency_weight >= 0):
+            raise ConfigError("guard_max_scale and guard_max_change must be positive (or None), "
+                              "0 <= guard_min_gain < 1, guard_consistency_weight >= 0")
         for name in ("time_budget", "short_budget"):
             value = getattr(self, name)
             if value is not None and not value > 0:

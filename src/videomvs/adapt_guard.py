@@ -182,8 +182,9 @@ class HoldoutGuard:
         result.score = photometric / max(base.photometric, 1e-12)
         if s.guard_consistency_weight > 0 and base.consistency > 0:
             result.score += s.guard_consistency_weight * consistency / base.consistency
-        result.within_bounds = (math.isfinite(result.score) and result.scale_drift <= s.guard_max_scale
-                                and result.change <= s.guard_max_change)
+        result.within_bounds = (math.isfinite(result.score)
+                                and (s.guard_max_scale is None or result.scale_drift <= s.guard_max_scale)
+                                and (s.guard_max_change is None or result.change <= s.guard_max_change))
         self.checks.append(result)
         if self._base_state is None:
             self._base_state = _snapshot(model)

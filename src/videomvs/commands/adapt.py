@@ -63,10 +63,12 @@ class AdaptConfig:
     last weights, unchecked)."""
     guard_every: int = 10
     """Steps between the guard's checks of the held-out keyframes."""
-    guard_max_scale: float = 0.1
-    """Largest |log median(D / D_base)| of the held-out keyframes' predictions for weights to be kept."""
-    guard_max_change: float = 0.25
-    """Largest mean per-pixel |D - D_base| / D_base of the held-out keyframes' predictions for weights to be kept."""
+    guard_max_scale: float | None = None
+    """Largest |log median(D / D_base)| of the held-out keyframes' predictions for weights to be kept (e.g. 0.2);
+    default: no bound."""
+    guard_max_change: float | None = None
+    """Largest mean per-pixel |D - D_base| / D_base of the held-out keyframes' predictions for weights to be kept;
+    default: no bound."""
     force: bool = False
     """Write the last weights even when the guard judged earlier ones, or the base weights, better."""
     lr: float = 5e-5
@@ -149,7 +151,7 @@ def run(cfg: AdaptConfig) -> int:
             raise ConfigError(f"{flag} must be a positive number of seconds, got {value}")
     if cfg.steps_per_window < 0 or cfg.min_keyframes < 1 or cfg.guard_every < 1:
         raise ConfigError("--steps-per-window must be >= 0, --min-keyframes and --guard-every at least 1")
-    if not (cfg.guard_max_scale > 0 and cfg.guard_max_change > 0):
+    if not all(b > 0 for b in (cfg.guard_max_scale, cfg.guard_max_change) if b is not None):
         raise ConfigError("--guard-max-scale and --guard-max-change must be positive")
     if cfg.max_frames is not None and cfg.max_frames < 2:
         raise ConfigError(f"--max-frames must be at least 2, got {cfg.max_frames}")
