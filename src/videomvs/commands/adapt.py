@@ -178,7 +178,8 @@ def run(cfg: AdaptConfig) -> int:
         provenance = adapted_provenance(weights_path, meta, cfg.scene, settings_from(cfg, loss), report, size)
         save_weights(model, tmp, provenance=provenance)
     what = {"base": "the base weights (the guard fired)", "refused": "the base weights (not adapted)"}
+    losses = ("" if report.outcome == "refused" else
+              f"; self-supervised loss {report.loss_before:.4f} -> {report.loss_after:.4f}")
     print(f"wrote {cfg.out}: {what.get(report.outcome, 'adapted weights')} ({report.steps} steps in "
-          f"{report.seconds:.0f} s; self-supervised loss {report.loss_before:.4f} -> {report.loss_after:.4f}); "
-          f"predict with: videomvs predict {cfg.scene} --weights {cfg.out} --out DIR")
+          f"{report.seconds:.0f} s{losses}); predict with: videomvs predict {cfg.scene} --weights {cfg.out} --out DIR")
     return 0
