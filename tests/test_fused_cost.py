@@ -181,3 +181,34 @@ def test_kernels_leave_torch_threads_alone():
         assert torch.get_num_threads() == 1
     finally:
         torch.set_num_threads(previous)
+
+
+def test_every_registered_kernel_computes_the_same_cost_volume():
+    """One interface: every kernel of geometry.cost_volume.KERNELS gives the reference's values (float64, two
+    frames, batch 2, both grid normalisations); auto picks the fused kernel for constant CPU geometry and the
+    reference one when a pose needs a gradient; an unknown name is refused with the list of kernels."""
+    from videomvs.geometry import cost_volumes as cv
+
+    assert set(cv.KERNELS) >= {"fused", "reference", "gathered"}
+    for official_grid in (True, False):
+        args = _case(batch=2, channels=6, height=9, width=12, frames=2, n_planes=5, seed=3)
+        want = g.cost_volume(*args, official_grid=official_grid, method="reference")
+        for name in cv.KERNELS:
+            got = g.cost_volume(*args, official_grid=official_grid, method=name)
+            assert got.shape == want.shape and torch.allclose(got, want, rtol=1e-9, atol=1e-12), name
+    ref, srcs, world_T_ref, world_T_srcs, K, depths = _case(batch=1, channels=4, height=6, width=8,
+                                                            frames=1, n_planes=3)
+    calls = []
+    for name in ("fused", "reference"):
+        kernel = cv.KERNELS[name]
+        original = kernel.compute
+        kernel.compute = lambda *a, _n=name, _o=original: calls.append(_n) or _o(*a)
+    try:
+        g.cost_volume(ref, srcs, world_T_ref, world_T_srcs, K, depths)
+        g.cost_volume(ref, srcs, world_T_ref.clone().requires_grad_(True), world_T_srcs, K, depths)
+    finally:
+        for name in ("fused", "reference"):
+            del cv.KERNELS[name].compute
+    assert calls == ["fused", "reference"]
+    with pytest.raises(ValueError, match="'gathered'"):
+        g.cost_volume(ref, srcs, world_T_ref, world_T_srcs, K, depths, method="grid")

@@ -139,7 +139,7 @@ def test_host_cost_volume_is_the_pytorch_networks(exports, monkeypatch):
 def test_cost_volume_graph_function_matches_grid_sample():
     """The gathered cost volume of the graph computes what the project's grid_sample cost volume computes."""
     from videomvs import geometry
-    from videomvs.deploy.graphs import gathered_cost_volume
+    from videomvs.geometry.cost_volumes import gathered_cost_volume
 
     gen = torch.Generator().manual_seed(1)
     ref, srcs = torch.randn(1, 8, 12, 16, generator=gen), torch.randn(2, 8, 12, 16, generator=gen)

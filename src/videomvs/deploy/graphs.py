@@ -32,6 +32,7 @@ import torch
 from torch import nn
 
 from videomvs import geometry
+from videomvs.geometry.cost_volumes import PLANE_CHUNK, gathered_cost_volume
 from videomvs.models import FusionNet, PairNet
 
 SCALES = ("sixteenth", "eighth", "quarter", "half", "full")
@@ -44,78 +45,6 @@ SKIP_NAMES = ("skip_half", "skip_quarter", "skip_eighth", "skip_sixteenth")
 """Names of the four encoder skips (1/2 … 1/16), inputs of the decoder graph."""
 DECODER_OUTPUTS = tuple(f"{kind}_{scale}" for kind in ("sigmoid", "inverse_depth", "depth") for scale in SCALES)
 """The decoder graph's outputs: ``sigmoid_*``, ``inverse_depth_*``, ``depth_*`` at every scale."""
-
-
-PLANE_CHUNK = 4
-"""Depth planes sampled at a time in :func:`gathered_cost_volume` (measured fastest on onnxruntime's CPU provider:
-1 plane makes the per-pixel products too small, 8 or more spill the caches)."""
-
-
-def _bilinear_taps(grid_nd2: torch.Tensor, height: int, width: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """The four bilinear taps of ``grid_sample(align_corners=True, padding_mode="zeros")`` for every sample.
-
-    Args:
-        grid_nd2: (..., 2) normalised sample positions (x, y) in [−1, 1] (outside: zeros).
-        height, width: size of the sampled map.
-
-    Returns:
-        ``(flat, weight)``, each (..., 4): the taps' row-major pixel index ``y·W + x`` and bilinear weight, in the
-        order (x0, y0), (x0 + 1, y0), (x0, y0 + 1), (x0 + 1, y0 + 1); a tap outside the map (or of a non-finite
-        position) has weight 0 and index ``H·W`` (a zero row appended to the sampled table).
-    """
-    x = (grid_nd2[..., 0] + 1) / 2 * (width - 1)
-    y = (grid_nd2[..., 1] + 1) / 2 * (height - 1)
-    x0, y0 = torch.floor(x), torch.floor(y)
-    fx, fy = x - x0, y - y0
-    xs = torch.stack([x0, x0 + 1, x0, x0 + 1], dim=-1)
-    ys = torch.stack([y0, y0, y0 + 1, y0 + 1], dim=-1)
-    weight = torch.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], dim=-1)
-    inside = (xs >= 0) & (xs <= width - 1) & (ys >= 0) & (ys <= height - 1)  # False for NaN
-    flat = torch.where(inside, ys * width + xs, torch.full_like(xs, height * width)).long()
-    return flat, torch.where(inside, weight, torch.zeros_like(weight))
-
-
-def gathered_cost_volume(
-    ref_half_bchw: torch.Tensor,
-    measurement_half_mchw: torch.Tensor,
-    grids_mdhw2: torch.Tensor,
-    frame_weights_m: torch.Tensor,
-    plane_chunk: int = PLANE_CHUNK,
-) -> torch.Tensor:
-    """The plane-sweep dot-product cost volume from precomputed sampling grids, for an ONNX graph.
-
-    Computes what ``geometry.cost_volume`` computes (bilinear samples of the measurement features, zeros outside,
-    dot product with the reference features over the C channels divided by C, mean over the frames) as a gather of
-    the four taps per sample and one small matrix product per pixel: on onnxruntime's CPU provider this is about
-    4× faster than ``GridSample`` (docs/deployment.md), same values to float rounding.
-
-    Args:
-        ref_half_bchw: (1, C, H, W) reference features at 1/2.
-        measurement_half_mchw: (M, C, H, W) measurement features, in cost-volume order.
-        grids_mdhw2: (M, D, H, W, 2) ``geometry.plane_sweep_grid`` of every frame.
-        frame_weights_m: (M,) weight of each frame's cost: 1/n for the n real frames, 0 for padding.
-        plane_chunk: planes gathered at a time (bounds the M×chunk×4 taps × C values per pixel in memory).
-
-    Returns:
-        (1, D, H, W) ``Σ_m weight_m · Σ_c ref_c · warped_mc / C``.
-    """
-    n_frames, channels, height, width = measurement_half_mchw.shape
-    n_pixels, n_planes = height * width, grids_mdhw2.shape[1]
-    table = measurement_half_mchw.permute(0, 2, 3, 1).reshape(n_frames, n_pixels, channels)
-    table = torch.cat([table, table.new_zeros(n_frames, 1, channels)], dim=1).reshape(-1, channels)
-    frame_offset = (torch.arange(n_frames) * (n_pixels + 1)).view(1, n_frames, 1, 1)
-    ref = ref_half_bchw.permute(0, 2, 3, 1).reshape(n_pixels, channels, 1)
-    grids = grids_mdhw2.permute(2, 3, 0, 1, 4).reshape(n_pixels, n_frames, n_planes, 2)  # pixel-major
-    chunks = []
-    for start in range(0, n_planes, plane_chunk):
-        stop = min(start + plane_chunk, n_planes)
-        flat, weight = _bilinear_taps(grids[:, :, start:stop], height, width)  # P, M, d, 4
-        taps = table[(flat + frame_offset).reshape(-1)].reshape(n_pixels, -1, channels)  # P, M·d·4, C
-        dots = torch.matmul(taps, ref).reshape(n_pixels, n_frames, stop - start, 4)
-        chunks.append(torch.sum(dots * weight, dim=-1) / channels)  # P, M, d
-    cost = torch.cat(chunks, dim=2) if len(chunks) > 1 else chunks[0]
-    cost = torch.sum(cost * frame_weights_m.view(1, n_frames, 1), dim=1)  # P, D
-    return cost.t().reshape(1, n_planes, height, width)
 
 
 class FeaturesGraph(nn.Module):

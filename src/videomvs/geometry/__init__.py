@@ -18,8 +18,8 @@ from videomvs.geometry.camera import (
 )
 from videomvs.geometry.planes import depth_planes
 from videomvs.geometry.pose import invert_pose, pose_distance, relative_pose
+from videomvs.geometry.cost_volumes import cost_volume
 from videomvs.geometry.warp import (
-    cost_volume,
     downsample_nearest,
     inverse_warp,
     plane_sweep_cost,

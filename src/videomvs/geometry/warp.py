@@ -1,4 +1,5 @@
-"""Plane-sweep cost volume, z-buffered depth reprojection and depth-based inverse warping.
+"""Plane-sweep grids and the per-frame reference cost, z-buffered depth reprojection and depth-based inverse
+warping (the cost volume's implementations: :mod:`videomvs.geometry.cost_volumes`).
 
 Conventions: ``docs/conventions.md``. Reference/destination camera = the one we predict for; source/measurement
 camera = the one whose pixels are sampled. ``src_T_ref = inv(world_T_src) @ world_T_ref``.
@@ -7,12 +8,12 @@ camera = the one whose pixels are sampled. ``src_T_ref = inv(world_T_src) @ worl
 from __future__ import annotations
 
 from functools import lru_cache
-from typing import Literal, Sequence
+from typing import Literal
 
 import torch
 import torch.nn.functional as F
 
-from videomvs.geometry._checks import check_frame_count, check_same, check_shape
+from videomvs.geometry._checks import check_same, check_shape
 from videomvs.geometry.camera import (
     backproject_depth,
     normalize_pixel_coordinates,
@@ -126,62 +127,6 @@ def plane_sweep_cost(
                                align_corners=True).view(batch, channels, e - s, height, width)
         cost[:, s:e] = torch.sum(ref * warped, dim=1) / channels
     return cost
-
-
-CostMethod = Literal["auto", "fused", "reference"]
-
-
-def cost_volume(
-    ref_features_bchw: torch.Tensor,
-    src_features: Sequence[torch.Tensor],
-    world_T_ref: torch.Tensor,
-    world_T_srcs: Sequence[torch.Tensor],
-    K_b33: torch.Tensor,
-    depths_d: torch.Tensor,
-    *,
-    official_grid: bool = True,
-    method: CostMethod = "auto",
-) -> torch.Tensor:
-    """Cost volume averaged over several measurement frames (summed in the given order, divided by their count).
-
-    Two implementations compute the same values: ``"reference"`` warps the source features with ``grid_sample``
-    (:func:`plane_sweep_cost` per frame, the official algorithm, planes in chunks) and ``"fused"`` warps and takes
-    the dot product in one pass without materialising the warped features
-    (:func:`videomvs.geometry.fused_cost.fused_cost_volume`, CPU, forward and backward, sample positions in
-    float64). ``"auto"`` (default) takes the fused one for CPU tensors whose poses and intrinsics need no gradient,
-    else the reference.
-
-    Args:
-        ref_features_bchw: (B, C, H, W) reference features at the cost-volume resolution.
-        src_features: M tensors (B, C, H, W), the measurement features.
-        world_T_ref: (B, 4, 4) reference pose; world_T_srcs: M poses (B, 4, 4).
-        K_b33: (B, 3, 3) intrinsics at the feature resolution.
-        depths_d: (D,) plane depths (see :func:`videomvs.geometry.depth_planes`).
-        method: ``auto`` / ``fused`` / ``reference``.
-    Returns:
-        (B, D, H, W) fused cost volume (the fused method returns channels-last strides).
-    """
-    check_frame_count(src_features, world_T_srcs)
-    if method not in ("auto", "fused", "reference"):
-        raise ValueError(f"method must be 'auto', 'fused' or 'reference', got {method!r}")
-    if method == "auto":
-        from videomvs.geometry.fused_cost import fused_available
-
-        constant = not any(t.requires_grad for t in (world_T_ref, K_b33, depths_d, *world_T_srcs))
-        method = "fused" if ref_features_bchw.device.type == "cpu" and constant and fused_available() else "reference"
-    if method == "fused":
-        from videomvs.geometry.fused_cost import fused_cost_volume
-
-        return fused_cost_volume(ref_features_bchw, src_features, world_T_ref, world_T_srcs, K_b33, depths_d,
-                                 official_grid=official_grid)
-    batch, _, height, width = ref_features_bchw.shape
-    fused = ref_features_bchw.new_zeros(batch, depths_d.shape[0], height, width)
-    for features, pose in zip(src_features, world_T_srcs):
-        fused += plane_sweep_cost(
-            ref_features_bchw, features, world_T_ref, pose, K_b33, depths_d, official_grid=official_grid
-        )
-    fused /= len(src_features)
-    return fused
 
 
 def project_depth_zbuffer(
