@@ -21,7 +21,7 @@ import torch  # noqa: E402
 
 from videomvs import cpu  # noqa: E402
 from videomvs.commands.bench import _stream  # noqa: E402
-from videomvs.commands.predict import parse_size  # noqa: E402
+from videomvs.config_utils import parse_network_size as parse_size  # noqa: E402
 from videomvs.models import build_network  # noqa: E402
 from videomvs.models.inference import full_dtype, resolve_precision  # noqa: E402
 from videomvs.online import OnlineDepthPredictor  # noqa: E402
@@ -65,7 +65,7 @@ def main() -> None:
     print(f"{'operator (self time)':48s} {'ms/kf':>8s} {'share':>6s}")
     for key, t in sorted(by_op.items(), key=lambda kv: -kv[1])[:args.top]:
         print(f"{key[:48]:48s} {t / 1e3 / args.keyframes:8.2f} {100 * t / total:5.1f}%")
-    print(f"\nconvolutions by input shape (ms per keyframe):")
+    print("\nconvolutions by input shape (ms per keyframe):")
     convs = [e for e in events if "convolution" in e.key]
     others = [e for e in events if "convolution" not in e.key]
     for e in sorted(convs, key=lambda e: -e.self_cpu_time_total)[:args.top]:

@@ -107,7 +107,7 @@ def run(cfg: BenchConfig) -> int:
     import numpy as np
     import torch
 
-    from videomvs.commands.predict import parse_size
+    from videomvs.config_utils import parse_network_size as parse_size
     from videomvs.models import build_network
     from videomvs.models.inference import full_dtype, resolve_precision, torch_dtype
     from videomvs.online import OnlineDepthPredictor, StageTimes
@@ -209,7 +209,7 @@ def _onnx_manifest(cfg: BenchConfig):
         return None
     if cfg.backend != "onnxruntime":
         raise ConfigError("--onnx DIR is for --backend onnxruntime")
-    from videomvs.commands.predict import parse_size
+    from videomvs.config_utils import parse_network_size as parse_size
     from videomvs.deploy.manifest import read_manifest
     from videomvs.deploy.runtime import check_run_options
 

@@ -68,7 +68,8 @@ class EvaluateSuiteConfig:
 
 
 def run(cfg: EvaluateSuiteConfig) -> int:
-    from videomvs.commands.predict import announce_precision, parse_size
+    from videomvs.commands.predict import announce_precision
+    from videomvs.config_utils import parse_network_size as parse_size
     from videomvs.errors import ConfigError
     from videomvs.models.inference import resolve_precision
     from videomvs.suite import Setting, SuiteOptions, run_suite
