@@ -122,7 +122,10 @@ def measure_scene(name: str, path: Path, args) -> dict:
         settings = AdaptSettings(steps=args.steps, lr=args.lr, params=args.params, subsequence=args.subsequence,
                                  amp=args.amp, loss=SelfSupWeights(smoothness=args.smoothness,
                                                                    consistency=args.consistency, scales=args.scales),
-                                 steps_per_window=args.steps_per_window, guard=args.guard, force=args.force)
+                                 steps_per_window=args.steps_per_window, guard=args.guard, force=args.force,
+                                 time_budget=args.time_budget or None, short_budget=args.short_budget or None,
+                                 guard_every=args.guard_every,
+                                 guard_consistency_weight=args.guard_consistency_weight)
         trace: list[dict] = []
 
         def score_check(step: int, m) -> None:  # --trace: the whole scene with this check's weights (ground truth)
@@ -186,6 +189,64 @@ def plot(results: dict, path: Path) -> None:
     fig.savefig(path, dpi=110)
 
 
+GUARD_RULES: dict[str, tuple[float, float | None, float | None, float]] = {
+    "held-out photometric": (0.0, None, None, 0.0),
+    "photometric + consistency": (1.0, None, None, 0.0),
+    "photometric + consistency + drift <= 0.1/0.25": (1.0, 0.1, 0.25, 0.0),
+    "photometric + consistency + drift <= 0.15/0.3": (1.0, 0.15, 0.3, 0.0),
+    "photometric + consistency + drift <= 0.2/0.4": (1.0, 0.2, 0.4, 0.0),
+    "photometric + drift <= 0.1/0.25": (0.0, 0.1, 0.25, 0.0),
+    "photometric + drift <= 0.2/0.4": (0.0, 0.2, 0.4, 0.0),
+    "photometric + consistency, min gain 2 %": (1.0, None, None, 0.02),
+}
+"""The guard rules compared on the traces (consistency weight, scale bound, change bound, minimum gain)."""
+
+
+def replay_rule(checks: list[dict], upto: int, rule: tuple | None) -> int:
+    """The index of the check a rule keeps among ``checks`` (the guard's signals, step 0 first) up to step ``upto``;
+    ``rule`` None = the last check (no guard). As :class:`videomvs.adapt_guard.HoldoutGuard` decides."""
+    inside = [i for i, c in enumerate(checks) if c["step"] <= upto]
+    if rule is None:
+        return inside[-1]
+    weight, max_scale, max_change, min_gain = rule
+    base = checks[0]
+
+    def score(c: dict) -> float:
+        value = c["photometric"] / base["photometric"]
+        return value + (weight * c["consistency"] / base["consistency"] if weight and base["consistency"] else 0.0)
+
+    best = 0
+    for i in inside[1:]:
+        c = checks[i]
+        ok = (max_scale is None or c["scale_drift"] <= max_scale) and (max_change is None or c["change"] <= max_change)
+        if ok and score(c) < score(checks[best]) and score(c) < score(base) * (1 - min_gain):
+            best = i
+    return best
+
+
+def replay(folders: list[Path], steps_per_window: list[float], cap: int) -> list[dict]:
+    """Every rule of :data:`GUARD_RULES` (and none) at every steps-per-window on the ``--trace`` runs in
+    ``folders``: the abs-rel change against the base weights of the check each keeps, per scene."""
+    traces = {}
+    for folder in folders:
+        for name, r in json.loads((folder / "adaptation.json").read_text())["scenes"].items():
+            if r.get("offline", {}).get("trace") and r["offline"]["adapt"].get("guard"):
+                traces[name] = r["offline"]
+    rows = []
+    for spw in steps_per_window:
+        for rule_name, rule in [("last weights (no guard)", None), *GUARD_RULES.items()]:
+            changes = {}
+            for name, o in traces.items():
+                checks, scored = o["adapt"]["guard"]["checks"], {t["step"]: t["abs_rel"] for t in o["trace"]}
+                kept = checks[replay_rule(checks, min(cap, int(np.ceil(spw * o["adapt"]["windows"]))), rule)]
+                changes[name] = 100.0 * (scored[kept["step"]] / scored[0] - 1.0)
+            rows.append({"steps_per_window": spw, "rule": rule_name, "mean": float(np.mean(list(changes.values()))),
+                         "worst": max(changes.values()), "changes": changes})
+            print(f"| {spw:g} | {rule_name} | {rows[-1]['mean']:+.1f} % | {rows[-1]['worst']:+.1f} % | "
+                  + " | ".join(f"{v:+.1f}" for v in changes.values()) + " |")
+    return rows
+
+
 def merge_runs(folders: list[Path], scene_order: list[str], out: Path) -> dict:
     """Join the ``adaptation.json`` of runs split over cores (one mode or scene each) into ``out``; returns the
     scenes, in ``scene_order`` first."""
@@ -217,6 +278,12 @@ def main() -> int:
     ap.add_argument("--guard", action=argparse.BooleanOptionalAction, default=AdaptSettings.guard)
     ap.add_argument("--force", action=argparse.BooleanOptionalAction, default=AdaptSettings.force)
     ap.add_argument("--trace", action="store_true", help="offline: score the whole scene at every guard check")
+    ap.add_argument("--replay", type=Path, nargs="*", default=None,
+                    help="instead of measuring: replay the guard rules on the --trace runs in these folders")
+    ap.add_argument("--time-budget", type=float, default=AdaptSettings.time_budget, help="0 = none")
+    ap.add_argument("--short-budget", type=float, default=AdaptSettings.short_budget, help="0 = none")
+    ap.add_argument("--guard-every", type=int, default=AdaptSettings.guard_every)
+    ap.add_argument("--guard-consistency-weight", type=float, default=AdaptSettings.guard_consistency_weight)
     ap.add_argument("--params", default=AdaptSettings.params)
     ap.add_argument("--subsequence", type=int, default=AdaptSettings.subsequence)
     ap.add_argument("--amp", default="auto")
@@ -249,6 +316,10 @@ def main() -> int:
         torch.set_num_threads(args.threads)
     args.out.mkdir(parents=True, exist_ok=True)
     results: dict = {}
+    if args.replay is not None:  # --steps caps the replayed schedules, as it caps adapt's
+        rows = replay(args.replay, [4.0, 8.0, 16.0], args.steps)
+        (args.out / "replay.json").write_text(json.dumps(rows, indent=1))
+        return 0
     if args.merge is not None:
         results = merge_runs(args.merge, args.scenes, args.out / "adaptation.json")
     else:
