@@ -143,3 +143,17 @@ def scene_factory(tmp_path: Path) -> Callable[..., Path]:
         return write_tiny_scene(tmp_path / name, **kw)
 
     return make
+
+
+def randomise_batchnorms(model) -> None:
+    """Give every BatchNorm2d of ``model`` non-trivial statistics and affine parameters (seeded), so that folding
+    them into the convolutions changes the weights measurably."""
+    import torch
+
+    gen = torch.Generator().manual_seed(0)
+    for m in model.modules():
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.copy_(0.1 * torch.randn(m.running_mean.shape, generator=gen))
+            m.running_var.copy_(0.5 + torch.rand(m.running_var.shape, generator=gen))
+            m.weight.data.copy_(1 + 0.1 * torch.randn(m.weight.shape, generator=gen))
+            m.bias.data.copy_(0.1 * torch.randn(m.bias.shape, generator=gen))

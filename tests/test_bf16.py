@@ -15,6 +15,7 @@ import pytest
 import torch
 
 from _conformance import HOLOLENS, VIDEOMVS, build_official_weights
+from conftest import randomise_batchnorms
 from videomvs import cpu
 from videomvs.models import build_network
 from videomvs.models.inference import fold_batchnorms, for_inference, full_dtype, torch_dtype
@@ -27,16 +28,6 @@ native_bf16 = pytest.mark.skipif(not cpu.bf16_supported(),
                                         "several times slower than float32 here")
 
 
-def _randomise_batchnorms(model: torch.nn.Module) -> None:
-    gen = torch.Generator().manual_seed(0)
-    for m in model.modules():
-        if isinstance(m, torch.nn.BatchNorm2d):
-            m.running_mean.copy_(0.1 * torch.randn(m.running_mean.shape, generator=gen))
-            m.running_var.copy_(0.5 + torch.rand(m.running_var.shape, generator=gen))
-            m.weight.data.copy_(1 + 0.1 * torch.randn(m.weight.shape, generator=gen))
-            m.bias.data.copy_(0.1 * torch.randn(m.bias.shape, generator=gen))
-
-
 def test_dtype_names():
     assert torch_dtype("bfloat16") is torch.bfloat16 and torch_dtype("float64") is torch.float64
     assert full_dtype(torch.bfloat16) is torch.float32 and full_dtype(torch.float64) is torch.float64
@@ -47,7 +38,7 @@ def test_dtype_names():
 def test_folding_batchnorms_keeps_the_float64_function():
     torch.manual_seed(0)
     model = build_network("pair", n_planes=8, hyper_channels=4).double().eval()
-    _randomise_batchnorms(model)
+    randomise_batchnorms(model)
     x = torch.randn(1, 3, 64, 64, dtype=torch.float64)
     before = model.features(x)
     n_bn = sum(isinstance(m, torch.nn.BatchNorm2d) for m in model.modules())

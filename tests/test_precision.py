@@ -5,12 +5,12 @@ a CPU without native bfloat16 does with ``--dtype bfloat16`` — simulated, so t
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
+from conftest import randomise_batchnorms
 from videomvs import cpu
 from videomvs.cli import main
 from videomvs.models import build_network
@@ -96,16 +96,6 @@ def test_training_and_adaptation_ask_the_same_probe(monkeypatch):
     assert "native bf16 (AMX" in _amp_text("auto", torch.bfloat16, cpu_device)
 
 
-def _randomise_batchnorms(model: torch.nn.Module) -> None:
-    gen = torch.Generator().manual_seed(0)
-    for m in model.modules():
-        if isinstance(m, torch.nn.BatchNorm2d):
-            m.running_mean.copy_(0.1 * torch.randn(m.running_mean.shape, generator=gen))
-            m.running_var.copy_(0.5 + torch.rand(m.running_var.shape, generator=gen))
-            m.weight.data.copy_(1 + 0.1 * torch.randn(m.weight.shape, generator=gen))
-            m.bias.data.copy_(0.1 * torch.randn(m.bias.shape, generator=gen))
-
-
 def test_lite0_blocks_fold_and_fuse():
     """EfficientNet-Lite0's BatchNorms (outside nn.Sequential, declared in FOLD_CHAINS) fold, and its ReLU6s fuse
     into the convolutions; the float64 function is unchanged by the folding."""
@@ -113,7 +103,7 @@ def test_lite0_blocks_fold_and_fuse():
 
     torch.manual_seed(0)
     features = EfficientNetLite0Features().double().eval()
-    _randomise_batchnorms(features)
+    randomise_batchnorms(features)
     x = torch.randn(1, 3, 64, 64, dtype=torch.float64)
     before = features(x)
     n_bn = sum(isinstance(m, torch.nn.BatchNorm2d) for m in features.modules())
@@ -146,7 +136,7 @@ def test_float32_fast_path_equals_the_network_as_it_is(backbone, network):
 
     torch.manual_seed(0)
     model = build_network(network, n_planes=8, hyper_channels=4, backbone=backbone).eval()
-    _randomise_batchnorms(model)
+    randomise_batchnorms(model)
     K = np.array([[58.0, 0, 31.5], [0, 58.0, 31.5], [0, 0, 1]])
     fast = OnlineDepthPredictor(model, K, (64, 64), network_size=(64, 64), dtype="float32")
     exact = OnlineDepthPredictor(model, K, (64, 64), network_size=(64, 64), dtype="float32-exact")
@@ -167,7 +157,7 @@ def test_bfloat16_without_native_bf16_runs_correctly_and_warns(monkeypatch, tmp_
     _simulate(monkeypatch, AMD_ZEN3)
     torch.manual_seed(0)
     model = build_network("fusion", n_planes=8, hyper_channels=4).eval()
-    _randomise_batchnorms(model)
+    randomise_batchnorms(model)
     K = np.array([[58.0, 0, 31.5], [0, 58.0, 31.5], [0, 0, 1]])
     bf16 = OnlineDepthPredictor(model, K, (64, 64), network_size=(64, 64), dtype="bfloat16")
     assert bf16.precision.warning is not None
