@@ -42,10 +42,35 @@ def _occupied_on(b, support_id: int, centre: np.ndarray, yaw: float, z_top: floa
     return out
 
 
-def _fill_support(b, rng: np.random.Generator, smalls: list, support_id: int, support) -> None:
-    """Pack items onto one support (its top, or the shelf inside it at ``dropOnTopElevation``)."""
+def free_spot(model, item, scale: float, inside: bool, placed: list[tuple[np.ndarray, float]],
+              rng: np.random.Generator) -> np.ndarray | None:
+    """A random free position for ``item`` (scaled by ``scale``) on the support ``model``, or None.
+
+    Args:
+        model, item: catalog models (``width``, ``depth``, ``height`` in metres): the support and what goes on it.
+        scale: the item's scale; inside: the support is a shelf inside the piece (items taller than
+            :data:`videomvs.synthetic.rooms.SHELF_GAP` do not fit).
+        placed: ``(position, radius)`` of what is already on the support, in its frame; the new one is appended.
+        rng: draws the position (two uniforms, only when the item fits the footprint).
+    Returns:
+        (2,) position in the support's frame, kept inside its footprint and clear of ``placed``; None when the item
+        does not fit or the drawn spot is taken.
+    """
     from videomvs.synthetic.rooms import SHELF_GAP
 
+    radius = 0.5 * scale * math.hypot(item.width, item.depth)
+    hx, hy = 0.5 * model.width - radius - 0.01, 0.5 * model.depth - radius - 0.01
+    if hx <= 0 or hy <= 0 or (inside and scale * item.height > SHELF_GAP):
+        return None
+    local = np.array([rng.uniform(-hx, hx), rng.uniform(-hy, hy)])
+    if any(np.linalg.norm(local - p) < radius + r for p, r in placed):
+        return None
+    placed.append((local, radius))
+    return local
+
+
+def _fill_support(b, rng: np.random.Generator, smalls: list, support_id: int, support) -> None:
+    """Pack items onto one support (its top, or the shelf inside it at ``dropOnTopElevation``)."""
     model, centre, z, yaw, _kind = support
     top = model.drop_on_top
     if top is None or top <= 0.05:
@@ -59,14 +84,9 @@ def _fill_support(b, rng: np.random.Generator, smalls: list, support_id: int, su
             break
         item = smalls[int(rng.integers(len(smalls)))]
         scale = float(rng.uniform(*SCALE_RANGE))
-        radius = 0.5 * scale * math.hypot(item.width, item.depth)
-        hx, hy = 0.5 * model.width - radius - 0.01, 0.5 * model.depth - radius - 0.01
-        if hx <= 0 or hy <= 0 or (inside and scale * item.height > SHELF_GAP):
+        local = free_spot(model, item, scale, inside, placed, rng)
+        if local is None:
             continue
-        local = np.array([rng.uniform(-hx, hx), rng.uniform(-hy, hy)])
-        if any(np.linalg.norm(local - p) < radius + r for p, r in placed):
-            continue
-        placed.append((local, radius))
         pos = centre + rotation_z(yaw)[:2, :2] @ local
         b.add_model(item, pos, z + top, float(rng.uniform(-math.pi, math.pi)), "small", scale)
         wanted -= 1

@@ -32,6 +32,7 @@ import cv2
 import numpy as np
 
 from videomvs.synthetic import assets as assets_mod
+from videomvs.synthetic.clutter import free_spot
 from videomvs.synthetic.meshes import quad_part, rotation_z
 from videomvs.synthetic.meshworld import AssetCredit, MeshPart, MeshWorld, SurfaceMaterial
 from videomvs.synthetic.scene import FreeSpace, PointLight, clearance_map, largest_free_area, rect_xy
@@ -590,14 +591,9 @@ def _small_objects(b: _Builder, supports: list[tuple[object, np.ndarray, float, 
         for k in range(int(rng.integers(1, 5))):
             lamp = k == 0 and not inside and lamps and kind in ("desk", "dresser") and rng.uniform() < 0.35
             item = lamps[int(rng.integers(len(lamps)))] if lamp else smalls[int(rng.integers(len(smalls)))]
-            radius = 0.5 * math.hypot(item.width, item.depth)
-            hx, hy = 0.5 * model.width - radius - 0.01, 0.5 * model.depth - radius - 0.01
-            if hx <= 0 or hy <= 0 or (inside and item.height > SHELF_GAP):
+            local = free_spot(model, item, 1.0, inside, placed, rng)
+            if local is None:
                 continue
-            local = np.array([rng.uniform(-hx, hx), rng.uniform(-hy, hy)])
-            if any(np.linalg.norm(local - p) < radius + r for p, r in placed):
-                continue
-            placed.append((local, radius))
             pos = centre + rotation_z(yaw)[:2, :2] @ local
             b.add_model(item, pos, z + top, yaw + float(rng.uniform(-math.pi, math.pi)),
                         "table_lamp" if lamp else "small")
