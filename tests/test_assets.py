@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from videomvs.errors import ConfigError
-from videomvs.synthetic import assets
+from videomvs.synthetic import asset_loading, asset_records, assets
 from videomvs.synthetic.assets import AssetsMissing, find_sources, load_index, load_model, load_texture
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -546,12 +546,12 @@ def test_model_npz_cache(fake_root: Path, tmp_path: Path, no_jar: Path, monkeypa
     files = list((tmp_path / "cache/assets/models/Fake").glob("*.npz"))
     assert len(files) == 1
     assert load_model(model, cache_dir=tmp_path / "cache", jar=no_jar) is first  # in-process cache
-    assets._memory_cache.clear()
+    asset_loading._memory_cache.clear()
 
     def no_parse(*args, **kwargs):
         raise AssertionError("the .npz cache was not used")
 
-    monkeypatch.setattr(assets, "_parse_model", no_parse)
+    monkeypatch.setattr(asset_loading, "_parse_model", no_parse)
     again = load_model(model, cache_dir=tmp_path / "cache", jar=no_jar)
     assert again is not first and again.missing_textures == first.missing_textures
     for a, b in zip(again.parts, first.parts):
@@ -559,7 +559,7 @@ def test_model_npz_cache(fake_root: Path, tmp_path: Path, no_jar: Path, monkeypa
         assert (a.uv is None) == (b.uv is None) and (a.texture is None) == (b.texture is None)
         assert (a.color, a.opacity, a.material, a.texture_name) == (b.color, b.opacity, b.material, b.texture_name)
     monkeypatch.undo()
-    assets._memory_cache.clear()
+    asset_loading._memory_cache.clear()
     files[0].write_bytes(b"corrupt")
     assert load_model(model, cache_dir=tmp_path / "cache", jar=no_jar).n_triangles == 13  # re-parsed
 
@@ -630,7 +630,7 @@ def test_real_index_sizes_and_kinds(real_index: assets.AssetIndex) -> None:
     assert [m.key for m in index.models] == sorted(m.key for m in index.models)
     for m in index.models:
         assert 0 < min(m.size) and max(m.size) < 25, m.key  # metres, not centimetres
-        assert m.kind in assets.KINDS and m.library in assets.LIBRARY_LICENCES
+        assert m.kind in assets.KINDS and m.library in asset_records.LIBRARY_LICENCES
     beds = [m for m in index.by_kind("bed") if not any(w in m.name.lower() for w in ("crib", "baby", "child"))]
     for bed in beds:
         assert 1.5 <= max(bed.width, bed.depth) <= 2.7, bed.key
