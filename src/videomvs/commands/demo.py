@@ -15,6 +15,10 @@ from pathlib import Path
 from typing import Literal
 
 from videomvs.errors import ConfigError
+from videomvs.synthetic.world_registry import WORLDS
+
+#: ``--world``: ``auto`` or a synthetic world (:data:`videomvs.synthetic.world_registry.WORLDS`).
+DemoWorld = Literal[("auto", *WORLDS)]  # type: ignore[valid-type]
 
 
 def default_cache_dir() -> Path:
@@ -30,7 +34,7 @@ class DemoConfig:
     """Output folder."""
     seed: int = 7
     """Seed of the synthetic scene."""
-    world: Literal["auto", "procedural", "rooms"] = "auto"
+    world: DemoWorld = "auto"
     """Synthetic world: auto = the furnished rooms world when its assets (Debian packages) are installed, else the
     procedural world."""
     frames: int = 150
@@ -69,10 +73,10 @@ def demo_world(world: str) -> str:
     """The world the demo uses: ``auto`` → rooms when its assets are installed (else procedural, said once)."""
     if world != "auto":
         return world
-    from videomvs.synthetic.assets import AssetsMissing, load_index
+    from videomvs.synthetic.assets import AssetsMissing
 
     try:
-        load_index()
+        WORLDS["rooms"].check_available()
     except AssetsMissing as exc:
         print(f"world: procedural (the rooms world needs its assets: {str(exc).splitlines()[0]})")
         return "procedural"

@@ -10,6 +10,7 @@ from pathlib import Path
 
 from videomvs.config_utils import parse_size
 from videomvs.errors import ConfigError
+from videomvs.synthetic.world_registry import WorldName, get_world
 
 
 @dataclass
@@ -20,9 +21,9 @@ class SynthConfig:
     """Output folder (must not exist unless --overwrite); written as OUT.tmp-* and renamed when complete."""
     seed: int = 0
     """Random seed: the same seed gives identical files."""
-    world: Literal["procedural", "rooms"] = "procedural"
-    """Which world: procedural (analytic shapes, procedural textures) or rooms (furniture models and photo
-    textures from the Debian packages that `make venv` installs)."""
+    world: WorldName = "procedural"
+    """Which world (videomvs.synthetic.world_registry): procedural (analytic shapes, procedural textures) or rooms
+    (furniture models and photo textures from the Debian packages that `make venv` installs)."""
     frames: int = 200
     """Number of frames."""
     size: str = "320x256"
@@ -64,10 +65,7 @@ def run(config: SynthConfig) -> int:
     width, height = parse_size(config.size)
     if config.cpu_threads is not None and config.cpu_threads < 1:
         raise ConfigError(f"--cpu-threads must be ≥ 1 (or None), got {config.cpu_threads}")
-    if config.world == "rooms":
-        from videomvs.synthetic.assets import load_index
-
-        load_index()  # fails early, naming the packages, when the assets are missing
+    get_world(config.world).check_available()  # fails early, naming the packages, when the assets are missing
     if config.device.startswith("cuda") and not torch.cuda.is_available():
         raise ConfigError(f"--device {config.device}: CUDA is not available in this torch build / machine")
     try:

@@ -1,8 +1,10 @@
-"""The synthetic worlds: a seeded room + trajectory + camera, rendered frame by frame in memory.
+"""A synthetic scene: a seeded room + trajectory + camera, rendered frame by frame in memory.
 
-Two worlds share the camera, the trajectories and the sensor effects: ``procedural`` (analytic primitives with
-procedural textures, :mod:`videomvs.synthetic.scene`; always available) and ``rooms`` (furniture models and photo
-textures from Debian packages as triangle meshes, :mod:`videomvs.synthetic.rooms`, ray-cast with Open3D).
+The worlds (:data:`~videomvs.synthetic.world_registry.WORLDS`) share the camera, the trajectories and the sensor
+effects: ``procedural`` (analytic primitives with procedural textures, :mod:`videomvs.synthetic.scene`; always
+available) and ``rooms`` (furniture models and photo textures from Debian packages as triangle meshes,
+:mod:`videomvs.synthetic.rooms`, ray-cast with Open3D). What differs between them is in
+:mod:`videomvs.synthetic.world_registry`; this module holds the configuration and the shared rendering.
 """
 
 from __future__ import annotations
@@ -19,20 +21,16 @@ import torch.nn.functional as F
 from videomvs.errors import ConfigError
 from videomvs.synthetic.intrinsics import HFOV_RANGE_DEG, WIDE_HFOV_RANGE_DEG, sample_intrinsics
 from videomvs.synthetic.meshworld import MeshWorld
-from videomvs.synthetic.render import Renderer, RenderOutput, limit_cpu_threads
-from videomvs.synthetic.scene import GeneratedScene, generate_scene
-from videomvs.synthetic.trajectory import LOOK_DISTANCE, generate_trajectory, smooth_noise
+from videomvs.synthetic.render import RenderOutput, limit_cpu_threads
+from videomvs.synthetic.scene import GeneratedScene
+from videomvs.synthetic.trajectory import generate_trajectory, smooth_noise
+from videomvs.synthetic.world_registry import WORLDS, get_world, world_specific_options, worlds_with
 
-
-#: The synthetic worlds.
-WORLDS = ("procedural", "rooms")
-#: Distances (m) of the points the camera looks at in the rooms world: close-ups of furniture and corners too.
-ROOMS_LOOK_DISTANCE = (0.5, 5.0)
 #: The world options that close the sim-to-real gap (fields of :class:`SyntheticConfig`, all off by default).
 WORLD_OPTIONS = ("clutter", "photo_surfaces", "glossy", "lighting", "handheld", "wide_fov", "sensor",
                  "rolling_shutter")
 #: The options that only the rooms world has.
-ROOMS_OPTIONS = ("clutter", "photo_surfaces", "glossy", "lighting")
+ROOMS_OPTIONS = WORLDS["rooms"].options
 
 
 @dataclass
@@ -42,9 +40,10 @@ class SyntheticConfig:
     seed: int = 0
     """Random seed: it determines the room, objects, textures, lights, trajectory, intrinsics and noise."""
     world: str = "procedural"
-    """Which world: "procedural" (boxes, spheres, cylinders, panels with procedural textures; always available) or
-    "rooms" (furnished rooms from the Sweet Home 3D furniture models and photo textures; needs the Debian packages
-    that `make venv` installs, see docs/synthetic.md)."""
+    """Which world, a name in :data:`~videomvs.synthetic.world_registry.WORLDS`: "procedural" (boxes, spheres,
+    cylinders, panels with procedural textures; always available) or "rooms" (furnished rooms from the Sweet Home 3D
+    furniture models and photo textures; needs the Debian packages that `make venv` installs, see
+    docs/synthetic.md)."""
     n_frames: int = 200
     """Number of frames."""
     width: int = 320
@@ -100,8 +99,7 @@ class SyntheticConfig:
 
     def validate(self) -> None:
         """Raise :class:`~videomvs.errors.ConfigError` if a value is out of range."""
-        if self.world not in WORLDS:
-            raise ConfigError(f"world must be one of {', '.join(WORLDS)}, got {self.world!r}")
+        world = get_world(self.world)
         if self.n_frames < 1:
             raise ConfigError(f"n_frames must be ≥ 1, got {self.n_frames}")
         if self.width < 8 or self.height < 8:
@@ -118,13 +116,16 @@ class SyntheticConfig:
             raise ConfigError("noise_std, exposure_jitter and blur_sigma must be ≥ 0")
         if self.texture_size < 8 or self.texture_size & (self.texture_size - 1):
             raise ConfigError(f"texture_size must be a power of two ≥ 8, got {self.texture_size}")
-        rooms_only = [name for name in ROOMS_OPTIONS if getattr(self, name)]
-        if rooms_only and self.world != "rooms":
-            raise ConfigError(f"{', '.join(rooms_only)} need world='rooms', got {self.world!r}")
+        specific = world_specific_options()
+        missing = [name for name in WORLD_OPTIONS if name in specific and getattr(self, name)
+                   and name not in world.options]
+        if missing:
+            need = " or ".join(f"world={name!r}" for name in worlds_with(missing)) or "another world"
+            raise ConfigError(f"{', '.join(missing)} need {need}, got {self.world!r}")
 
     def with_options(self, names: "tuple[str, ...] | list[str]") -> "SyntheticConfig":
-        """A copy with the named world options (:data:`WORLD_OPTIONS`) switched on; rooms-only options
-        (:data:`ROOMS_OPTIONS`) are skipped in the procedural world.
+        """A copy with the named world options (:data:`WORLD_OPTIONS`) switched on; options that only other worlds
+        have (e.g. the rooms world's :data:`ROOMS_OPTIONS`) are skipped, as in the procedural world.
 
         Raises:
             ConfigError: an unknown option name.
@@ -132,7 +133,10 @@ class SyntheticConfig:
         unknown = sorted(set(names) - set(WORLD_OPTIONS))
         if unknown:
             raise ConfigError(f"unknown world option(s) {unknown}; known: {', '.join(WORLD_OPTIONS)}")
-        on = {n: True for n in names if self.world == "rooms" or n not in ROOMS_OPTIONS}
+        world = WORLDS.get(self.world)
+        own = world.options if world is not None else ()
+        specific = world_specific_options()
+        on = {n: True for n in names if n in own or n not in specific}
         return dataclasses.replace(self, **on)
 
     def option_rng(self, name: str) -> np.random.Generator:
@@ -163,6 +167,7 @@ class SyntheticScene:
         config: the configuration.
         K_33: (3, 3) float64 intrinsics at ``config.width × config.height``.
         world_T_cam: (N, 4, 4) float64 camera-to-world poses.
+        world: the :class:`~videomvs.synthetic.world_registry.World` of ``config.world``.
         generated: the room geometry, free-space map and points of interest: a
             :class:`~videomvs.synthetic.scene.GeneratedScene` (procedural world) or a
             :class:`~videomvs.synthetic.meshworld.MeshWorld` (rooms world).
@@ -174,15 +179,8 @@ class SyntheticScene:
         self.config = config
         rng = np.random.default_rng(config.seed)
         self._device = torch.device(device)
-        if config.world == "rooms":
-            from videomvs.synthetic.rooms import generate_rooms
-
-            from videomvs.synthetic.roomopts import room_options
-
-            self.generated: GeneratedScene | MeshWorld = generate_rooms(
-                rng, n_objects=config.n_objects, max_texture_side=config.texture_size, options=room_options(config))
-        else:
-            self.generated = generate_scene(rng, n_objects=config.n_objects, texture_size=config.texture_size)
+        self.world = get_world(config.world)
+        self.generated: GeneratedScene | MeshWorld = self.world.generate(rng, config)
         self.K_33 = sample_intrinsics(rng, config.width, config.height, config.hfov_deg,
                                       WIDE_HFOV_RANGE_DEG if config.wide_fov else HFOV_RANGE_DEG)
         motion, speeds = None, (config.min_speed, config.max_speed)
@@ -192,26 +190,15 @@ class SyntheticScene:
             motion, speeds = draw_profile(config.option_rng("handheld")), WALKING_SPEED
         self.world_T_cam = generate_trajectory(rng, self.generated.free_space, self.generated.targets,
                                                config.n_frames, fps=config.fps, speed_range=speeds,
-                                               look_distance=ROOMS_LOOK_DISTANCE if config.world == "rooms"
-                                               else LOOK_DISTANCE, motion=motion)
+                                               look_distance=self.world.look_distance(), motion=motion)
         n = config.n_frames
         self._log_gain = smooth_noise(rng, n, 1.5 * config.fps, config.exposure_jitter)
         self._blur = rng.uniform(0.0, 1.0, n) * config.blur_sigma
         self._noise_seed = int(rng.integers(2**62))
-        if config.world == "rooms":
-            from videomvs.synthetic.raycast import MeshRenderer
-
-            # ray casting runs on the CPU with every core (Embree and Numba's pool, unlike torch's OpenMP, stay
-            # fast on a busy machine); frames move to ``device`` afterwards; with the lighting option the sun
-            # through the windows casts shadows too
-            extra = {"shadow_lights": 2} if config.lighting else {}
-            self.renderer = MeshRenderer(self.generated, self.K_33, config.width, config.height, cpu_threads=None,
-                                         **extra)
-        else:
-            self.renderer = Renderer(self.generated.geometry, self.K_33, config.width, config.height,
-                                     device=device, cpu_threads=cpu_threads)
+        self.renderer = self.world.renderer(self.generated, self.K_33, config, device=device,
+                                            cpu_threads=cpu_threads)
         self.cpu_threads = cpu_threads
-        self._gain = self._auto_exposure() if config.world == "rooms" else 1.0
+        self._gain = self._auto_exposure() if self.world.auto_exposure else 1.0
         self.sensor = None
         if config.sensor or config.rolling_shutter:
             from videomvs.synthetic.sensor import draw_sensor
@@ -247,7 +234,7 @@ class SyntheticScene:
             return self._render_torch(self._index(i))
 
     def _auto_exposure(self) -> float:
-        """One exposure gain for the whole scene (rooms world), as a camera's auto-exposure would settle on:
+        """One exposure gain for the whole scene (worlds with ``auto_exposure``: rooms), as a camera's auto-exposure would settle on:
         the 95th percentile of brightness over a few frames maps to 0.9 (gain clipped to [0.4, 2.5])."""
         n = len(self)
         picks = sorted({0, n // 3, (2 * n) // 3})

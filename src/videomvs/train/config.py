@@ -22,6 +22,7 @@ from videomvs.config_utils import NETWORK_SIZE_MULTIPLE, parse_size
 from videomvs.errors import ConfigError
 from videomvs.models.networks import ArchConfig
 from videomvs.models.presets import PRESETS, TRAIN_SIZES, arch_from_preset
+from videomvs.synthetic.world_registry import WORLDS
 
 
 def _make_arch_overrides() -> type:
@@ -41,6 +42,11 @@ ArchOverrides = _make_arch_overrides()
 """Dataclass with every :class:`~videomvs.models.ArchConfig` field as ``Optional`` (default None)."""
 
 
+#: ``--data.world``: a synthetic world (:data:`videomvs.synthetic.world_registry.WORLDS`) or ``mix`` (rooms and
+#: procedural scenes interleaved by ``--data.rooms-fraction``, :func:`videomvs.train.data.scene_world`).
+DataWorld = Literal[(*WORLDS, "mix")]  # type: ignore[valid-type]
+
+
 @dataclass
 class DataConfig:
     """Where training samples come from and how they are chosen, preprocessed and augmented."""
@@ -58,7 +64,7 @@ class DataConfig:
     """Number of synthetic validation scenes (seeds synthetic_seed + 1000000 + i)."""
     synthetic_seed: int = 0
     """First seed of the synthetic scenes."""
-    world: Literal["procedural", "rooms", "mix"] = "procedural"
+    world: DataWorld = "procedural"
     """Synthetic world: procedural (analytic shapes, procedural textures), rooms (furniture models and photo
     textures from Debian packages, docs/synthetic.md) or mix (both, interleaved by --data.rooms-fraction)."""
     rooms_fraction: float = 0.5

@@ -704,11 +704,11 @@ def build_sources(
         from videomvs.synthetic import SyntheticConfig
 
         count = n_synthetic if max_scenes is None else min(n_synthetic, max_scenes)
-        worlds = [scene_world(synthetic_world, i, rooms_fraction) for i in range(count)]
-        if "rooms" in worlds:
-            from videomvs.synthetic.assets import load_index
+        from videomvs.synthetic.world_registry import get_world
 
-            load_index()  # fails early, naming the packages, when the assets are missing
+        worlds = [scene_world(synthetic_world, i, rooms_fraction) for i in range(count)]
+        for name in dict.fromkeys(worlds):
+            get_world(name).check_available()  # fails early, naming the packages, when the assets are missing
         for i in progress_bar(range(count), desc="generating synthetic scenes", unit="scene",
                               disable=not progress, leave=False):
             cfg = SyntheticConfig(seed=synthetic_seed + i, world=worlds[i], n_frames=synthetic_frames,
