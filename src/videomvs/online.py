@@ -238,6 +238,58 @@ def check_intrinsics(K_33: object) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------------------------------------
+@dataclass
+class LoadedNetwork:
+    """A network ready for :class:`OnlineDepthPredictor`, with what ``videomvs predict`` records of its weights.
+
+    Attributes:
+        model: the network (a torch module, or an onnxruntime :class:`~videomvs.deploy.runtime.OnnxNetwork`).
+        weights: the weights file (torch), or the file name an ONNX export's manifest records (None if unknown).
+        network: ``"fusion"`` or ``"pair"``.
+        metadata: the weights' metadata (``network``, ``arch``, ``provenance``).
+        network_size: (width, height) network input.
+    """
+
+    model: object
+    weights: os.PathLike | str | None
+    network: str
+    metadata: dict
+    network_size: tuple[int, int]
+
+
+def load_network(
+    weights: str | os.PathLike | None,
+    network: Literal["fusion", "pair"] | None,
+    *,
+    device: str | torch.device = "cpu",
+    precision: Precision,
+    network_size: tuple[int, int] | None = None,
+) -> LoadedNetwork:
+    """Resolve the weights, choose the network input size and load the model, as :meth:`OnlineDepthPredictor.
+    from_weights` and ``videomvs predict`` do (:func:`videomvs.weights.resolve_weights`,
+    :func:`videomvs.weights.network_input_size`, :func:`videomvs.weights.load_weights`).
+
+    Args:
+        weights: a ``.safetensors`` weights file; default: the bundled weights of ``network``.
+        network: ``"fusion"`` or ``"pair"``; default: the one stored in ``weights``, else fusion.
+        device: where the model is loaded.
+        precision: the resolved precision (the model is loaded in its full dtype).
+        network_size: (width, height) network input; default: the size stored in the weights, else 320×256.
+
+    Returns:
+        The loaded network with its weights file, network name, metadata and network size.
+
+    Raises:
+        WeightsError: missing/unreadable weights, or weights of another network than ``network``.
+    """
+    from videomvs.weights import load_weights, network_input_size, resolve_weights
+
+    path, name, meta = resolve_weights(weights, network)
+    size = network_input_size(meta) if network_size is None else network_size
+    model = load_weights(path, device=device, dtype=full_dtype(precision.dtype))
+    return LoadedNetwork(model=model, weights=path, network=name, metadata=meta, network_size=size)
+
+
 class OnlineDepthPredictor:
     """Stateful online predictor around a :class:`PairNet` or :class:`FusionNet`.
 
@@ -385,16 +437,13 @@ class OnlineDepthPredictor:
             ConfigError: ``device="cuda"`` without a CUDA device.
             ValueError: an unknown ``dtype``, bad ``K_33``, sizes or ``measurement_frames``.
         """
-        from videomvs.weights import load_weights, network_input_size, resolve_weights
-
         if torch.device(device).type == "cuda" and not torch.cuda.is_available():
             raise ConfigError("device 'cuda' was requested but torch sees no CUDA device")
         precision = dtype if isinstance(dtype, Precision) else resolve_precision(dtype, device)
-        path, _, meta = resolve_weights(weights, network)
-        size = network_input_size(meta) if network_size is None else network_size
-        model = load_weights(path, device=device, dtype=full_dtype(precision.dtype))
-        return cls(model, K_33, image_size, network_size=size, n_measurement=measurement_frames, crop=crop,
-                   device=device, dtype=precision, nonfinite_pose=nonfinite_pose, **options)
+        loaded = load_network(weights, network, device=device, precision=precision, network_size=network_size)
+        return cls(loaded.model, K_33, image_size, network_size=loaded.network_size,
+                   n_measurement=measurement_frames, crop=crop, device=device, dtype=precision,
+                   nonfinite_pose=nonfinite_pose, **options)
 
     # ------------------------------------------------------------------------------------------------------
     @property

@@ -134,7 +134,7 @@ def run(cfg: AdaptConfig) -> int:
     import torch
 
     from videomvs.adapt import adapt_model, adapted_provenance, load_scene_without_depth
-    from videomvs.commands.predict import parse_size
+    from videomvs.config_utils import parse_network_size as parse_size
     from videomvs.outputs import output_file, refuse_overlap
     from videomvs.train.selfsup import SelfSupWeights
     from videomvs.weights import default_input_size, describe_weights, load_weights, resolve_weights, save_weights
@@ -174,7 +174,7 @@ def run(cfg: AdaptConfig) -> int:
         model = load_weights(weights_path, device=cfg.device)
         print(f"weights: {describe_weights(weights_path, meta)}")
         report = adapt_model(model, scene, settings_from(cfg, loss), network_size=size, crop=cfg.crop,
-                             progress=cfg.progress)
+                             progress=cfg.progress, log=print)
         provenance = adapted_provenance(weights_path, meta, cfg.scene, settings_from(cfg, loss), report, size)
         save_weights(model, tmp, provenance=provenance)
     what = {"base": "the base weights (the guard fired)", "refused": "the base weights (not adapted)"}

@@ -9,7 +9,7 @@ from typing import Annotated, Literal
 
 import tyro
 
-from videomvs.config_utils import parse_network_size as parse_size  # bench and evaluate-suite import it from here
+from videomvs.config_utils import parse_network_size as parse_size
 from videomvs.errors import ConfigError
 from videomvs.weights import default_input_size, describe_weights, resolve_weights  # noqa: F401 (re-exported)
 
@@ -161,15 +161,70 @@ def run(cfg: PredictConfig) -> int:
 
 
 def _predict_into(cfg: PredictConfig, folder: Path, rerun_path: Path | None) -> dict:
-    """Load, predict and write every output into ``folder`` (the temporary folder); returns a summary."""
-    import numpy as np
+    """Load, predict and write every output into ``folder`` (the temporary folder).
+
+    Args:
+        cfg: the command's options.
+        folder: the temporary output folder.
+        rerun_path: where to write the rerun recording, or None for none.
+
+    Returns:
+        A summary: ``{"keyframes": count, "metrics": whether metrics.json was written}``.
+    """
+    from videomvs.io_utils import write_json_atomic
+    from videomvs.online import OnlineDepthPredictor
+
+    scene, index_lines = _load_scene(cfg)
+    precision, loaded, offline = _load_network(cfg, folder)
+    predictor = OnlineDepthPredictor(
+        loaded.model, scene.K, scene.image_size, network_size=loaded.network_size,
+        n_measurement=cfg.measurement_frames, crop=cfg.crop, device=cfg.device, dtype=precision,
+    )
+    stepper = predictor  # what predict_scene streams through (with --adapt online, an adapting wrapper)
+    if cfg.adapt == "online":
+        from videomvs.adapt import online_adapter_for
+
+        stepper = online_adapter_for(predictor, cfg)
+    recording = writer = None
+    if rerun_path is not None:
+        from videomvs.viz.rerun_log import open_recording
+
+        recording = open_recording(rerun_path, recording_id=cfg.rerun_recording_id)
+    try:
+        # predict, writing each keyframe's files as it comes (nothing is kept in memory but small per-frame data)
+        writer = PredictionWriter(folder, scene, predictor, n_measurement=cfg.measurement_frames,
+                                  max_depth=cfg.max_depth)
+        elapsed = _stream(cfg, scene, index_lines, stepper, writer, recording)
+        if writer.count == 0:
+            raise _no_keyframe_error(cfg, scene, index_lines)
+        metrics = writer.finish()
+        write_json_atomic(folder / "config.json", _resolved_config(cfg, loaded, precision, offline, stepper))
+        _print_summary(writer.count, elapsed, index_lines, metrics)
+        if recording is not None:
+            recording.close()
+    except BaseException:
+        if writer is not None:
+            writer.close()
+        if recording is not None:
+            recording.close(keep=False)
+        raise
+    return {"keyframes": writer.count, "metrics": metrics is not None}
+
+
+def _load_scene(cfg: PredictConfig):
+    """The scene of ``cfg.scene`` and the lines of ``--keyframes`` (None without it), after checking the device and
+    setting the thread count.
+
+    Args:
+        cfg: the command's options.
+
+    Returns:
+        ``(scene, index_lines)``.
+    """
     import torch
 
     from videomvs.data.scene import load_scene
-    from videomvs.errors import SceneError
-    from videomvs.models.inference import full_dtype, precision_record, resolve_precision
-    from videomvs.online import OnlineDepthPredictor, parse_index_lines, predict_scene
-    from videomvs.weights import load_weights
+    from videomvs.online import parse_index_lines
 
     scene = load_scene(cfg.scene, check_files=True, max_frames=cfg.max_frames, progress=cfg.progress)
     index_lines = None
@@ -183,95 +238,147 @@ def _predict_into(cfg: PredictConfig, folder: Path, rerun_path: Path | None) -> 
         raise ConfigError("--device cuda was requested but torch sees no CUDA device")
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
+    return scene, index_lines
 
-    # model
+
+def _load_network(cfg: PredictConfig, folder: Path):
+    """The network of ``--backend`` (the ONNX graphs of ``--onnx``, or the torch weights, adapted first with
+    ``--adapt offline``), announced on stdout.
+
+    Args:
+        cfg: the command's options.
+        folder: the temporary output folder (``--adapt offline`` writes its weights there).
+
+    Returns:
+        ``(precision, loaded network, offline adaptation report or None)``.
+    """
+    from videomvs.models.inference import resolve_precision
+    from videomvs.online import load_network
+
     precision = resolve_precision(_predict_dtype(cfg), cfg.device)
+    offline = None
     if cfg.backend == "onnxruntime":
-        model, weights_path, network, meta, size = _onnx_network(cfg)
+        from videomvs.deploy.manifest import manifest_summary
+        from videomvs.deploy.runtime import load_onnx_network
+
+        loaded = load_onnx_network(cfg.onnx, threads=cfg.threads, verify_files=False)  # by _check_onnx_options
+        print(f"graphs: {cfg.onnx} ({manifest_summary(loaded.model.manifest)})")
+        return precision, loaded, offline
+    loaded = load_network(cfg.weights, cfg.network, device=cfg.device, precision=precision,
+                          network_size=parse_size(cfg.size) if cfg.size else None)
+    print(f"weights: {describe_weights(loaded.weights, loaded.metadata)}")
+    if cfg.adapt == "offline":  # adapted (guarded) first; the file goes into the output folder
+        from videomvs.adapt import adapt_for_predict
+
+        offline = adapt_for_predict(cfg, loaded.model, loaded.weights, loaded.metadata, loaded.network_size,
+                                    folder, log=print)
+    announce_precision(precision)
+    return precision, loaded, offline
+
+
+def _stream(cfg: PredictConfig, scene, index_lines, stepper, writer: PredictionWriter, recording) -> float:
+    """Predict the scene through ``stepper`` and hand each keyframe to ``writer`` (and to the rerun recording).
+
+    Args:
+        cfg: the command's options.
+        scene: the loaded scene; index_lines: the ``--keyframes`` lines, or None.
+        stepper: the predictor (or its online-adapting wrapper).
+        writer: where the keyframes' files go.
+        recording: the rerun recording, or None.
+
+    Returns:
+        The wall time of the prediction loop, seconds.
+    """
+    import numpy as np
+
+    from videomvs.online import predict_scene
+
+    if recording is not None:
+        from videomvs.viz.rerun_log import log_frame, log_trajectory
+
+        valid = np.isfinite(scene.world_T_cam).all(axis=(1, 2))
+        log_trajectory(recording, scene.world_T_cam[valid])
+    t0 = time.perf_counter()
+    for pred in predict_scene(stepper, scene, index_lines=index_lines, max_frames=cfg.max_frames,
+                              progress=cfg.progress):
+        writer.add(pred)
+        if recording is not None:
+            gt = scene.depth(pred.index) if scene.has_depth else None
+            log_frame(recording, pred.index, pred.name or "", scene.image(pred.index), pred.depth_hw,
+                      writer.predictor.network_K, pred.world_T_cam, gt_depth_hw=gt)
+    return time.perf_counter() - t0
+
+
+def _no_keyframe_error(cfg: PredictConfig, scene, index_lines):
+    """The error of a run that predicted no keyframe, saying why.
+
+    Args:
+        cfg: the command's options; scene: the loaded scene; index_lines: the ``--keyframes`` lines, or None.
+
+    Returns:
+        The :class:`~videomvs.errors.SceneError` to raise.
+    """
+    import numpy as np
+
+    from videomvs.errors import SceneError
+
+    if index_lines is not None:
+        why = f"the keyframe index file {cfg.keyframes} has no keyframe line (only TRACKING LOST lines)"
     else:
-        weights_path, network, meta = resolve_weights(cfg.weights, cfg.network)
-        size = parse_size(cfg.size or default_input_size(meta))
-        model = load_weights(weights_path, device=cfg.device, dtype=full_dtype(precision.dtype))
-        print(f"weights: {describe_weights(weights_path, meta)}")
-        if cfg.adapt == "offline":  # adapted (guarded) first; the file goes into the output folder
-            from videomvs.adapt import adapt_for_predict
+        n = len(scene) if cfg.max_frames is None else min(cfg.max_frames, len(scene))
+        n_valid = int(np.isfinite(scene.world_T_cam[:n]).all(axis=(1, 2)).sum())
+        why = (f"of its {n} frames ({n_valid} with a valid pose) fewer than two became keyframes: a "
+               "prediction needs a second keyframe, which needs the camera to move (pose distance 0.1, "
+               "about 10 cm) since the first one, with valid poses")
+    return SceneError(f"{cfg.scene}: no keyframe was predicted: {why}. Nothing was written")
 
-            offline = adapt_for_predict(cfg, model, weights_path, meta, size, folder)
-        announce_precision(precision)
-    predictor = OnlineDepthPredictor(
-        model, scene.K, scene.image_size, network_size=size, n_measurement=cfg.measurement_frames, crop=cfg.crop,
-        device=cfg.device, dtype=precision,
-    )
-    stepper = predictor  # what predict_scene streams through (with --adapt online, an adapting wrapper)
-    if cfg.adapt == "online":
-        from videomvs.adapt import online_adapter_for
 
-        stepper = online_adapter_for(predictor, cfg)
-    recording = writer = None
-    if rerun_path is not None:
-        from videomvs.viz.rerun_log import log_frame, log_trajectory, open_recording
+def _resolved_config(cfg: PredictConfig, loaded, precision, offline, stepper) -> dict:
+    """What config.json records: the options, the resolved weights, network, size and precision, and the
+    adaptation's settings and results.
 
-        recording = open_recording(rerun_path, recording_id=cfg.rerun_recording_id)
-    try:
-        if recording is not None:
-            valid = np.isfinite(scene.world_T_cam).all(axis=(1, 2))
-            log_trajectory(recording, scene.world_T_cam[valid])
+    Args:
+        cfg: the command's options; loaded: the :class:`~videomvs.online.LoadedNetwork`; precision: the resolved
+            precision; offline: the ``--adapt offline`` report, or None; stepper: the predictor, or its online
+            adapter.
 
-        # predict, writing each keyframe's files as it comes (nothing is kept in memory but small per-frame data)
-        writer = PredictionWriter(folder, scene, predictor, n_measurement=cfg.measurement_frames,
-                                  max_depth=cfg.max_depth)
-        t0 = time.perf_counter()
-        for pred in predict_scene(stepper, scene, index_lines=index_lines, max_frames=cfg.max_frames,
-                                  progress=cfg.progress):
-            writer.add(pred)
-            if recording is not None:
-                gt = scene.depth(pred.index) if scene.has_depth else None
-                log_frame(recording, pred.index, pred.name or "", scene.image(pred.index), pred.depth_hw,
-                          predictor.network_K, pred.world_T_cam, gt_depth_hw=gt)
-        elapsed = time.perf_counter() - t0
-        if writer.count == 0:
-            if index_lines is not None:
-                why = f"the keyframe index file {cfg.keyframes} has no keyframe line (only TRACKING LOST lines)"
-            else:
-                n = len(scene) if cfg.max_frames is None else min(cfg.max_frames, len(scene))
-                n_valid = int(np.isfinite(scene.world_T_cam[:n]).all(axis=(1, 2)).sum())
-                why = (f"of its {n} frames ({n_valid} with a valid pose) fewer than two became keyframes: a "
-                       "prediction needs a second keyframe, which needs the camera to move (pose distance 0.1, "
-                       "about 10 cm) since the first one, with valid poses")
-            raise SceneError(f"{cfg.scene}: no keyframe was predicted: {why}. Nothing was written")
+    Returns:
+        The JSON-ready record.
+    """
+    from videomvs.models.inference import precision_record
+    from videomvs.online import OnlineDepthPredictor
 
-        lost_seen = sum(1 for line in index_lines if line is None) if index_lines is not None else 0
-        metrics = writer.finish()
-        resolved = {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()}
-        resolved.update({"weights_resolved": str(weights_path), "network_resolved": network, "size_wh": list(size),
-                         "weights_metadata": {"arch": meta["arch"], "provenance": meta["provenance"]}})
-        if cfg.backend == "torch":
-            resolved["precision"] = precision_record(precision)
-        if cfg.backend == "onnxruntime":
-            resolved["onnx_manifest"] = {k: v for k, v in model.manifest.to_dict().items() if k != "graphs"}
-        if cfg.adapt == "offline":
-            resolved["offline_adaptation"] = {"file": "adapted.safetensors", **offline.to_dict()}
-        if stepper is not predictor:
-            resolved["online_adaptation"] = {"settings": stepper.settings.to_dict(), **stepper.stats.to_dict()}
-        from videomvs.io_utils import write_json_atomic
+    resolved = {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(cfg).items()}
+    meta = loaded.metadata
+    resolved.update({"weights_resolved": str(loaded.weights), "network_resolved": loaded.network,
+                     "size_wh": list(loaded.network_size),
+                     "weights_metadata": {"arch": meta["arch"], "provenance": meta["provenance"]}})
+    if cfg.backend == "torch":
+        resolved["precision"] = precision_record(precision)
+    if cfg.backend == "onnxruntime":
+        resolved["onnx_manifest"] = {k: v for k, v in loaded.model.manifest.to_dict().items() if k != "graphs"}
+    if cfg.adapt == "offline":
+        resolved["offline_adaptation"] = {"file": "adapted.safetensors", **offline.to_dict()}
+    if not isinstance(stepper, OnlineDepthPredictor):
+        resolved["online_adaptation"] = {"settings": stepper.settings.to_dict(), **stepper.stats.to_dict()}
+    return resolved
 
-        write_json_atomic(folder / "config.json", resolved)
-        ms = 1000.0 * elapsed / max(writer.count, 1)
-        print(f"{writer.count} keyframes predicted in {elapsed:.1f} s ({ms:.0f} ms per keyframe incl. I/O)"
-              + (f"; {lost_seen} tracking losses in the index file" if lost_seen else ""))
-        if metrics is not None:
-            from videomvs.metrics import format_table
 
-            print(format_table(metrics["mean"]))
-        if recording is not None:
-            recording.close()
-    except BaseException:
-        if writer is not None:
-            writer.close()
-        if recording is not None:
-            recording.close(keep=False)
-        raise
-    return {"keyframes": writer.count, "metrics": metrics is not None}
+def _print_summary(count: int, elapsed: float, index_lines, metrics: dict | None) -> None:
+    """Print the keyframe count and timing (and the index file's tracking losses), then the metrics table.
+
+    Args:
+        count: keyframes predicted; elapsed: seconds of the prediction loop; index_lines: the ``--keyframes``
+            lines, or None; metrics: :meth:`PredictionWriter.finish`'s result, or None.
+    """
+    lost_seen = sum(1 for line in index_lines if line is None) if index_lines is not None else 0
+    ms = 1000.0 * elapsed / max(count, 1)
+    print(f"{count} keyframes predicted in {elapsed:.1f} s ({ms:.0f} ms per keyframe incl. I/O)"
+          + (f"; {lost_seen} tracking losses in the index file" if lost_seen else ""))
+    if metrics is not None:
+        from videomvs.metrics import format_table
+
+        print(format_table(metrics["mean"]))
 
 
 def _predict_dtype(cfg: PredictConfig) -> str:
@@ -310,18 +417,6 @@ def _check_onnx_options(cfg: PredictConfig) -> None:
     size = parse_size(cfg.size) if cfg.size is not None else None
     check_run_options(read_manifest(cfg.onnx, verify_files=True), cfg.onnx, network=cfg.network,
                       network_size=size, measurement_frames=cfg.measurement_frames, weights=cfg.weights)
-
-
-def _onnx_network(cfg: PredictConfig):
-    """The onnxruntime network of ``--onnx`` (graph files verified), with what ``predict`` records of weights:
-    ``(network, weights name, network name, metadata, network size)``."""
-    from videomvs.deploy.manifest import manifest_summary
-    from videomvs.deploy.runtime import OnnxNetwork
-
-    model = OnnxNetwork(cfg.onnx, threads=cfg.threads, verify_files=False)  # verified by _check_onnx_options
-    print(f"graphs: {cfg.onnx} ({manifest_summary(model.manifest)})")
-    manifest = model.manifest
-    return model, manifest.weights.get("file"), manifest.network, model.weights_metadata, manifest.network_size
 
 
 def _crop(image, crop_x: int, crop_y: int):

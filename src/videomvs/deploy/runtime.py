@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Any, Sequence
+from typing import TYPE_CHECKING, Any, Sequence
 
 import numpy as np
 import torch
@@ -36,6 +36,9 @@ from videomvs.errors import ConfigError
 from videomvs.models import ArchConfig, FusionNet, FusionState, NetworkOutput, PairNet
 from videomvs.models.decoder import DepthOutput
 from videomvs.models.networks import Features, StepHooks
+
+if TYPE_CHECKING:
+    from videomvs.online import LoadedNetwork
 
 DEFAULT_MEASUREMENT_FRAMES = 2
 """Measurement frames per keyframe of :func:`onnx_predictor` for a ``host``-layout export (as ``predict``)."""
@@ -363,6 +366,27 @@ def check_run_options(
         if sha256_file(weights) != manifest.weights.get("sha256"):
             raise OnnxFolderError(f"{where} were exported from {manifest.weights.get('file')} (SHA-256 "
                                   f"{str(manifest.weights.get('sha256'))[:12]}…), not from {weights}")
+
+
+def load_onnx_network(folder: str | os.PathLike, *, threads: int | None = None,
+                      verify_files: bool = True) -> LoadedNetwork:
+    """The onnxruntime network of an export folder, with what ``videomvs predict`` records of its weights.
+
+    Args:
+        folder: a ``videomvs export-onnx`` folder.
+        threads: onnxruntime intra-op threads (default: torch's thread count).
+        verify_files: check every graph's SHA-256 against the manifest (off when already checked).
+
+    Returns:
+        A :class:`~videomvs.online.LoadedNetwork`: the :class:`OnnxNetwork`, the weights file name the manifest
+        records, the network name, the weights metadata and the graphs' network size.
+    """
+    from videomvs.online import LoadedNetwork
+
+    model = OnnxNetwork(folder, threads=threads, verify_files=verify_files)
+    manifest = model.manifest
+    return LoadedNetwork(model=model, weights=manifest.weights.get("file"), network=manifest.network,
+                         metadata=model.weights_metadata, network_size=manifest.network_size)
 
 
 def onnx_predictor(
