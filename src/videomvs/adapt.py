@@ -49,6 +49,7 @@ from videomvs import geometry
 from videomvs.errors import ConfigError, SceneError
 from videomvs.io_utils import sha256_file
 from videomvs.keyframes import KeyframeEvent, simulate_keyframes
+from videomvs.log import logger
 from videomvs.train.selfsup import (
     SelfSupWeights, denormalize_image, depth_consistency, selfsup_loss,
 )
@@ -515,7 +516,7 @@ def _refused(keyframes: int, windows: int, reason: str, start: float, log: Calla
 
 
 def adapt_model(model, scene, settings: AdaptSettings = AdaptSettings(), *, network_size: tuple[int, int],
-                crop: bool = False, progress: bool = True, log: Callable[[str], None] = print,
+                crop: bool = False, progress: bool = True, log: Callable[[str], None] = logger.info,
                 on_check: Callable[[int, nn.Module], None] | None = None) -> AdaptReport:
     """Adapt ``model`` in place to ``scene`` with the self-supervised losses, guarded by held-out keyframes.
 
@@ -526,7 +527,7 @@ def adapt_model(model, scene, settings: AdaptSettings = AdaptSettings(), *, netw
         network_size: (width, height) network input (as ``predict``).
         crop: centre-crop as ``predict --crop``.
         progress: show a progress bar.
-        log: where progress lines go.
+        log: where progress lines go (default: the ``videomvs`` logger, INFO; the commands pass ``print``).
         on_check: called with (step, model) after each guard check (the benchmark scores the weights there).
     Returns:
         The :class:`AdaptReport`; ``model`` holds the weights it names (``outcome``): the best the guard saw, the
@@ -662,11 +663,16 @@ ADAPTED_FILE = "adapted.safetensors"
 
 
 def adapt_for_predict(cfg, model, weights_path: Path, meta: dict, size: tuple[int, int], folder: Path,
-                      log: Callable[[str], None] = print) -> AdaptReport:
+                      log: Callable[[str], None] = logger.info) -> AdaptReport:
     """``predict --adapt offline``: adapt ``model`` in place to ``cfg.scene`` with the guard (the
     :class:`AdaptSettings` defaults, ``--measurement-frames``, ``--adapt-force``) and write the weights it ends with
     to ``folder / ADAPTED_FILE`` (``folder`` is predict's temporary output folder: the file appears with the other
     outputs or not at all). The model is adapted in float32 and handed back in its own dtype.
+
+    Args:
+        cfg: ``predict``'s options; model: the network (adapted in place); weights_path, meta: its weights file and
+            metadata; size: (width, height) network input; folder: where the adapted weights are written.
+        log: where progress lines go (default: the ``videomvs`` logger, INFO; ``predict`` passes ``print``).
 
     Returns:
         The adaptation's report.

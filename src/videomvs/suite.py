@@ -31,13 +31,14 @@ import os
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
 
 from videomvs.errors import ConfigError, SceneError, VideomvsError
 from videomvs.io_utils import sha256_file
 from videomvs.keyframes import TRACKING_LOST_LINE
+from videomvs.log import logger
 from videomvs.metrics import METRIC_NAMES, depth_metrics, mean_metrics
 
 KEYFRAME_MODES: tuple[str, ...] = ("online", "indices", "every-10", "every-20")
@@ -693,7 +694,7 @@ def run_suite(
     datasets: Sequence[str] | None = None,
     cache_dir: str | os.PathLike | None = None,
     model=None,
-    log=print,
+    log: Callable[[str], None] = logger.info,
 ) -> SuiteResult:
     """Evaluate every scene under ``root`` with every setting and write the tables and plots into ``out``.
 
@@ -711,14 +712,12 @@ def run_suite(
         options: shared options.
         datasets: only these dataset folders (default: all).
         model: an already loaded network (default: loaded from ``weights_path`` when first needed).
-        log: where progress lines go.
+        log: where progress lines go (default: the ``videomvs`` logger, INFO; the command passes ``print``).
 
     Raises:
         SuiteError, SceneError, WeightsError: bad input, before any output is written.
     """
-    from videomvs.log import progress as progress_bar
-
-    from videomvs.io_utils import write_json_atomic, write_text_atomic
+    from videomvs.data.scene import load_scene
 
     root, out = Path(root), Path(out)
     cache_dir = Path(cache_dir) if cache_dir is not None else out / "cache"
@@ -728,8 +727,6 @@ def run_suite(
     refs = discover_scenes(root, datasets, exclude=[out])
 
     # 1. validate everything up front
-    from videomvs.data.scene import load_scene
-
     scenes = {ref: load_scene(ref.path, require_depth=True, check_files=False, max_frames=options.max_frames)
               for ref in refs}
     plans = {(s, ref): plan_scene(root, ref, s, options, scene=scenes[ref]) for s in settings for ref in refs}
@@ -737,6 +734,29 @@ def run_suite(
 
     # 2. predict (or read back) and score
     result = SuiteResult()
+    _predict_and_score(result, settings, refs, plans, cache_dir=cache_dir, weights_path=weights_path,
+                       weights_sha=weights_sha, network=network, options=options, model=model, log=log)
+
+    # 3. tables and plots
+    _write_suite_outputs(result, root, out, weights_path=weights_path, weights_sha=weights_sha, network=network,
+                         settings=settings, refs=refs, plans=plans, options=options)
+    return result
+
+
+def _predict_and_score(result: SuiteResult, settings: Sequence[Setting], refs: Sequence[SceneRef],
+                       plans: dict[tuple[Setting, SceneRef], ScenePlan], *, cache_dir: Path, weights_path: Path,
+                       weights_sha: str, network: str, options: SuiteOptions, model, log) -> None:
+    """Predict (or read back from the cache) and score every scene with every setting, into ``result``.
+
+    Args:
+        result: filled in place (``by_setting``, ``n_cached``, ``n_predicted``).
+        settings, refs, plans: the settings, the scenes and their plans (:func:`plan_scene`).
+        cache_dir: the prediction cache; weights_path, weights_sha, network: the weights and their SHA-256.
+        options: shared options; model: an already loaded network, or None (loaded when first needed).
+        log: where progress lines go.
+    """
+    from videomvs.log import progress as progress_bar
+
     bar = progress_bar(total=len(plans), desc="scenes", unit="scene", disable=not options.progress)
     for setting in settings:
         result.by_setting[setting] = []
@@ -766,7 +786,22 @@ def run_suite(
                 f" ({'cached' if preds.from_cache else 'predicted'}), abs-rel {_fmt(scene_result.mean['abs_rel'])}")
     bar.close()
 
-    # 3. tables and plots
+
+def _write_suite_outputs(result: SuiteResult, root: Path, out: Path, *, weights_path: Path, weights_sha: str,
+                         network: str, settings: Sequence[Setting], refs: Sequence[SceneRef],
+                         plans: dict[tuple[Setting, SceneRef], ScenePlan], options: SuiteOptions) -> None:
+    """Write the per-setting tables and plots, ``study.{md,csv}`` and ``suite.json`` into ``out``; their paths go
+    into ``result.files``.
+
+    Args:
+        result: the scored scenes (:func:`_predict_and_score`); its ``files`` are filled in.
+        root, out: the suite's root and output folder.
+        weights_path, weights_sha, network: the weights, their SHA-256 and network.
+        settings, refs, plans: the settings, the scenes and their plans.
+        options: shared options.
+    """
+    from videomvs.io_utils import write_json_atomic, write_text_atomic
+
     for setting, results in result.by_setting.items():
         for kind, path in write_setting_outputs(out / setting.label, setting, results).items():
             result.files[f"{setting.label}/{kind}"] = path
@@ -790,4 +825,3 @@ def run_suite(
         ],
     })
     result.files["suite_json"] = out / "suite.json"
-    return result

@@ -56,7 +56,7 @@ def run(config: ConvertConfig) -> int:
         raise ConfigError(f"--out {config.out} is an existing file; expected a folder")
     with output_lock(config.out):
         _remove_stale_partials(config.out, multi=FORMATS[config.format][1])
-        results = convert(config.format, config.src, config.out, options)
+        results = convert(config.format, config.src, config.out, options, log=print)
     for r in results:
         if r.status == "skipped":  # converted scenes were fully validated before their rename
             load_scene(r.path, check_files=False)

@@ -107,7 +107,7 @@ def run(cfg: EvaluateSuiteConfig) -> int:
         progress=cfg.progress,
     )
     result = run_suite(cfg.root, cfg.out, weights_path=weights_path, network=network, settings=settings,
-                       options=options, datasets=list(cfg.datasets) or None, cache_dir=cfg.cache)
+                       options=options, datasets=list(cfg.datasets) or None, cache_dir=cfg.cache, log=print)
     for setting in result.by_setting:
         print()
         print(result.files[f"{setting.label}/table1_md"].read_text(encoding="utf-8").rstrip())

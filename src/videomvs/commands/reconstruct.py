@@ -186,7 +186,7 @@ def _convert(cfg: ReconstructConfig, out: Path) -> Path:
     from videomvs.convert import convert
     from videomvs.errors import ConfigError
 
-    results = convert(cfg.format, cfg.src, out, cfg.conversion)
+    results = convert(cfg.format, cfg.src, out, cfg.conversion, log=print)
     if len(results) != 1:
         raise ConfigError(f"{cfg.src} holds {len(results)} scenes ({', '.join(r.name for r in results[:4])}); "
                           "reconstruct takes one: pass a single scene's folder")

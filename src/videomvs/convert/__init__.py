@@ -13,6 +13,7 @@ from typing import Callable
 
 from videomvs.convert.common import ConvertOptions, SceneResult, convert_candidates, select_candidates
 from videomvs.errors import ConfigError
+from videomvs.log import logger
 
 # format name -> (module, whether SRC holds several scenes written to OUT/<scene name>)
 FORMATS: dict[str, tuple[str, bool]] = {
@@ -46,7 +47,7 @@ def check_options(fmt: str, options: ConvertOptions, option_names: tuple[str, ..
 
 
 def convert(fmt: str, src: str | Path, out: str | Path, options: ConvertOptions | None = None,
-            log: Callable[[str], None] = print) -> list[SceneResult]:
+            log: Callable[[str], None] = logger.info) -> list[SceneResult]:
     """Convert the scene(s) of format ``fmt`` found at ``src``.
 
     Dataset formats (scannet, 7scenes, tum, iclnuim, rgbdscenes, arkitscenes) write each scene to
@@ -58,7 +59,7 @@ def convert(fmt: str, src: str | Path, out: str | Path, options: ConvertOptions 
         src: input file or folder.
         out: output folder.
         options: conversion options (defaults when None).
-        log: where progress lines go.
+        log: where progress lines go (default: the ``videomvs`` logger, INFO; the commands pass ``print``).
 
     Returns:
         One :class:`SceneResult` per converted or skipped scene.

@@ -618,7 +618,7 @@ def select_candidates(candidates: list[Candidate], split_file: Path | None, src:
 
 def convert_candidates(fmt: str, candidates: list[Candidate], out_for: Callable[[Candidate], Path],
                        options: ConvertOptions, option_names: Sequence[str],
-                       log: Callable[[str], None] = print) -> list[SceneResult]:
+                       log: Callable[[str], None] = logger.info) -> list[SceneResult]:
     """Convert each candidate scene (skipping complete ones), stopping at the first error.
 
     Args:
@@ -627,7 +627,7 @@ def convert_candidates(fmt: str, candidates: list[Candidate], out_for: Callable[
         out_for: maps a candidate to its output scene folder.
         options: conversion options.
         option_names: the options this format reads (recorded and compared when resuming).
-        log: where progress lines go.
+        log: where progress lines go (default: the ``videomvs`` logger, INFO).
 
     Returns:
         One :class:`SceneResult` per candidate.
