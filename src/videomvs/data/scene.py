@@ -453,48 +453,12 @@ def load_scene(
         raise SceneError(f"{root}: scene folder does not exist")
     if not root.is_dir():
         raise SceneError(f"{root}: expected a scene folder, found a file")
-    images_dir = root / "images"
-    if not images_dir.is_dir():
-        raise SceneError(f"{images_dir}: missing images/ folder (expected images/*.png, *.jpg or *.jpeg)")
-    image_paths = _list_images(images_dir)
-    if not image_paths:
-        raise SceneError(f"{images_dir}: no images (*.png, *.jpg, *.jpeg) found")
-    stems: dict[str, str] = {}
-    for p in image_paths:
-        _check_name(images_dir, p.name)
-        if p.stem in stems:
-            raise SceneError(f"{images_dir}: two images share the name {p.stem!r} ({stems[p.stem]} and {p.name})")
-        stems[p.stem] = p.name
-
-    poses_path = root / "poses.txt"
-    if not poses_path.is_file():
-        raise SceneError(f"{poses_path}: missing poses.txt (one row-major 4×4 camera-to-world pose per line)")
-    world_T_cam = read_poses(poses_path)
-    if len(world_T_cam) != len(image_paths):
-        raise SceneError(
-            f"{poses_path}: has {len(world_T_cam)} poses but {images_dir} has {len(image_paths)} images "
-            "(expected one pose per image, in sorted file-name order)"
-        )
-
+    image_paths = _scene_images(root / "images")
+    world_T_cam = _scene_poses(root / "poses.txt", root / "images", image_paths)
     K_path = root / "K.txt"
     if not K_path.is_file():
         raise SceneError(f"{K_path}: missing K.txt (3×3 intrinsics)")
-
-    depth_dir = root / "depth"
-    depth_paths: list[Path] | None = None
-    if depth_dir.is_dir():
-        by_stem = {
-            p.stem: p for p in depth_dir.iterdir() if p.suffix.lower() == DEPTH_SUFFIX and not p.name.startswith(".")
-        }
-        missing = [p.name for p in image_paths if p.stem not in by_stem]
-        if missing:
-            raise SceneError(
-                f"{depth_dir}: no depth map for {len(missing)} of {len(image_paths)} images: {_name_list(missing)} "
-                "(expected depth/<image stem>.png)"
-            )
-        depth_paths = [by_stem[p.stem] for p in image_paths]
-    elif require_depth:
-        raise SceneError(f"{depth_dir}: missing depth/ folder (ground-truth depth is required here)")
+    depth_paths = _scene_depth(root / "depth", image_paths, require_depth)
 
     if max_frames is not None:
         image_paths = image_paths[:max_frames]
@@ -510,13 +474,7 @@ def load_scene(
     if check_files:
         _check_all_files(image_paths, depth_paths, image_size, progress)
     elif depth_paths is not None:
-        data = _read_bytes(depth_paths[0], "depth")
-        size = _image_size_from_header(data)
-        if size is not None and size != image_size:
-            raise SceneError(
-                f"{depth_paths[0]}: depth is {size[0]}×{size[1]} but its image {first.name} is "
-                f"{image_size[0]}×{image_size[1]}"
-            )
+        _check_first_depth(depth_paths[0], first, image_size)
 
     return Scene(
         root=root,
@@ -527,6 +485,102 @@ def load_scene(
         K=K,
         image_size=image_size,
     )
+
+
+def _check_first_depth(depth_path: Path, image_path: Path, image_size: tuple[int, int]) -> None:
+    """Without ``check_files``: the first depth map's size, read from its header only, must be its image's.
+
+    Args:
+        depth_path: the first depth map; image_path: its image; image_size: that image's (width, height).
+
+    Raises:
+        SceneError: an unreadable file, or a depth map of another size.
+    """
+    data = _read_bytes(depth_path, "depth")
+    size = _image_size_from_header(data)
+    if size is not None and size != image_size:
+        raise SceneError(
+            f"{depth_path}: depth is {size[0]}×{size[1]} but its image {image_path.name} is "
+            f"{image_size[0]}×{image_size[1]}"
+        )
+
+
+def _scene_images(images_dir: Path) -> list[Path]:
+    """The images of a scene's ``images/`` folder, in sorted file-name order, with valid and unique names.
+
+    Args:
+        images_dir: the scene's ``images/`` folder.
+
+    Returns:
+        The image paths.
+
+    Raises:
+        SceneError: a missing or empty folder, a bad name, or two images with one stem.
+    """
+    if not images_dir.is_dir():
+        raise SceneError(f"{images_dir}: missing images/ folder (expected images/*.png, *.jpg or *.jpeg)")
+    image_paths = _list_images(images_dir)
+    if not image_paths:
+        raise SceneError(f"{images_dir}: no images (*.png, *.jpg, *.jpeg) found")
+    stems: dict[str, str] = {}
+    for p in image_paths:
+        _check_name(images_dir, p.name)
+        if p.stem in stems:
+            raise SceneError(f"{images_dir}: two images share the name {p.stem!r} ({stems[p.stem]} and {p.name})")
+        stems[p.stem] = p.name
+    return image_paths
+
+
+def _scene_poses(poses_path: Path, images_dir: Path, image_paths: list[Path]) -> np.ndarray:
+    """The camera-to-world poses of ``poses.txt``, one per image.
+
+    Args:
+        poses_path: the scene's ``poses.txt``; images_dir, image_paths: its images (for the count check).
+
+    Returns:
+        (N, 4, 4) poses as :func:`read_poses` returns them.
+
+    Raises:
+        SceneError: a missing or bad file, or another count of poses than of images.
+    """
+    if not poses_path.is_file():
+        raise SceneError(f"{poses_path}: missing poses.txt (one row-major 4×4 camera-to-world pose per line)")
+    world_T_cam = read_poses(poses_path)
+    if len(world_T_cam) != len(image_paths):
+        raise SceneError(
+            f"{poses_path}: has {len(world_T_cam)} poses but {images_dir} has {len(image_paths)} images "
+            "(expected one pose per image, in sorted file-name order)"
+        )
+    return world_T_cam
+
+
+def _scene_depth(depth_dir: Path, image_paths: list[Path], require_depth: bool) -> list[Path] | None:
+    """The depth maps of a scene's ``depth/`` folder, one per image (``depth/<image stem>.png``).
+
+    Args:
+        depth_dir: the scene's ``depth/`` folder; image_paths: its images.
+        require_depth: fail without a ``depth/`` folder.
+
+    Returns:
+        The depth paths in image order, or None when the scene has no ``depth/`` folder.
+
+    Raises:
+        SceneError: an image without depth map, or no ``depth/`` folder with ``require_depth``.
+    """
+    if not depth_dir.is_dir():
+        if require_depth:
+            raise SceneError(f"{depth_dir}: missing depth/ folder (ground-truth depth is required here)")
+        return None
+    by_stem = {
+        p.stem: p for p in depth_dir.iterdir() if p.suffix.lower() == DEPTH_SUFFIX and not p.name.startswith(".")
+    }
+    missing = [p.name for p in image_paths if p.stem not in by_stem]
+    if missing:
+        raise SceneError(
+            f"{depth_dir}: no depth map for {len(missing)} of {len(image_paths)} images: {_name_list(missing)} "
+            "(expected depth/<image stem>.png)"
+        )
+    return [by_stem[p.stem] for p in image_paths]
 
 
 def _check_all_files(image_paths: list[Path], depth_paths: list[Path] | None, image_size: tuple[int, int],
