@@ -133,7 +133,8 @@ def measure_scene(name: str, path: Path, args) -> dict:
                 trace.append({"step": step, **run_predictions(m, scored, size, max_frames=args.max_frames)["mean"]})
 
         report = adapt_model(model, load_scene_without_depth(path, max_frames=args.max_frames), settings,
-                             network_size=size, progress=False, on_check=score_check if args.trace else None)
+                             network_size=size, progress=False, log=print,
+                             on_check=score_check if args.trace else None)
         result["offline"] = run_predictions(model, scored, size, max_frames=args.max_frames)
         result["offline"]["adapt"] = report.to_dict()
         result["offline"]["trace"] = trace

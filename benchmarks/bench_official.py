@@ -18,7 +18,9 @@ frame) so that both see the same machine load. For each keyframe it records
   (the official ``load_image`` reads a PNG; here the frame's uint8 array is converted to float32 RGB instead).
 - videomvs DTYPE: ``OnlineDepthPredictor.step`` end to end, as ``videomvs bench`` reports it: keyframe selection and
   preprocessing included (so the speed-up over the official timed region is conservative). ``float32-exact`` is the
-  network as built; ``float32`` the prepared fast path (folded BatchNorms, fused kernels; docs/speed.md).
+  network as built; ``float32`` the prepared fast path (folded BatchNorms, fused kernels; docs/speed.md);
+  ``bfloat16`` the same preparation in bfloat16 (on CPUs with native bf16; its depth differs from the official
+  float32 by bf16 rounding, ~1e-2, not 1e-7).
 
 The medians over ``--keyframes`` keyframes after the warm-up (as ``videomvs bench``: the first ``--warmup`` +
 ``--measurement-frames`` frames are not measured) are printed with the speed-up official / videomvs, the CPU, the
@@ -416,7 +418,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--warmup", type=int, default=3, help="keyframes run before measuring")
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
     parser.add_argument("--dtypes", nargs="+", default=["float32-exact", "float32"],
-                        choices=("float32-exact", "float32"), help="videomvs precisions timed")
+                        choices=("float32-exact", "float32", "bfloat16"),
+                        help="videomvs precisions timed (bfloat16: where the CPU has native bf16)")
     parser.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
     args = parser.parse_args(argv)
     if args.keyframes < 1 or args.warmup < 0 or args.measurement_frames < 1:

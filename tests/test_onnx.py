@@ -89,7 +89,8 @@ def torch_predictions(hololens_frames) -> dict[str, list]:
 
     scene, frames = hololens_frames
     return {network: _stream(OnlineDepthPredictor(load_weights(bundled_weights(network)), scene.K,
-                                                  scene.image_size, network_size=(160, 128), keep_outputs=True),
+                                                  scene.image_size, network_size=(160, 128), keep_outputs=True,
+                                                  dtype="float32"),
                              frames)
             for network in ("pair", "fusion")}
 
@@ -393,7 +394,7 @@ def test_other_architectures_export_and_match(tmp_path, arch):
     model = build_network("fusion", n_planes=8, hyper_channels=4, **arch).eval()
     export_onnx(model, tmp_path, network_size=(64, 64), weights={"file": "random", "sha256": None, "provenance": {}})
     K = np.array([[58.0, 0.0, 31.5], [0.0, 58.0, 31.5], [0.0, 0.0, 1.0]])
-    backends = [OnlineDepthPredictor(net, K, (64, 64), network_size=(64, 64), keep_outputs=True)
+    backends = [OnlineDepthPredictor(net, K, (64, 64), network_size=(64, 64), keep_outputs=True, dtype="float32")
                 for net in (model, OnnxNetwork(tmp_path))]
     count = 0
     for i, image, pose in _stream(64, 64, 6):
@@ -434,7 +435,8 @@ def test_float16_export_keeps_float32_inputs_and_outputs(tmp_path, layout):
             casts = [n for n in nodes if set(n.input) & set(inputs) and n.op_type == "Cast"]
             assert all(a.i != onnx.TensorProto.FLOAT16 for n in casts for a in n.attribute if a.name == "to")
     K = np.array([[58.0, 0.0, 31.5], [0.0, 58.0, 31.5], [0.0, 0.0, 1.0]])
-    backends = [OnlineDepthPredictor(net, K, (64, 64), network_size=(64, 64)) for net in (model, OnnxNetwork(tmp_path))]
+    backends = [OnlineDepthPredictor(net, K, (64, 64), network_size=(64, 64), dtype="float32")
+                for net in (model, OnnxNetwork(tmp_path))]
     for i, image, pose in _stream(64, 64, 4):
         want, got = (p.step(image, pose, index=i) for p in backends)
         if want is not None:
