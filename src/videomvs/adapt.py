@@ -468,12 +468,12 @@ def _train_windows(objective, frames: SceneFrames, windows: Sequence[Sequence[Pl
     its step. With a ``deadline`` (``time.perf_counter()`` value) the steps stop when the mean step time says the
     next one would end after it; ``after_step(n)`` (the guard) is called after step n and stops them by returning
     True. Returns the loss of every step taken, and whether the deadline stopped them."""
-    from tqdm import tqdm
+    from videomvs.log import progress as progress_bar
 
     optimizer = _adam(params, settings.lr)
     rng = np.random.default_rng(settings.seed)
     losses: list[float] = []
-    bar = tqdm(range(steps), desc="adapt", unit="step", disable=not progress)
+    bar = progress_bar(range(steps), desc="adapt", unit="step", disable=not progress)
     first = time.perf_counter()
     try:
         for step in bar:

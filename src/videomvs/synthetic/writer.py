@@ -17,11 +17,11 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from videomvs import __version__
 from videomvs.errors import ConfigError
 from videomvs.io_utils import write_json_atomic, write_png_atomic, write_text_atomic
+from videomvs.log import progress as progress_bar
 from videomvs.synthetic.meshworld import MeshWorld
 from videomvs.synthetic.world import WORLD_OPTIONS, SyntheticConfig, SyntheticScene
 
@@ -77,7 +77,7 @@ def write_scene(config: SyntheticConfig, out_dir: str | os.PathLike, *, progress
     Args:
         config: scene parameters.
         out_dir: destination folder; it must not exist unless ``overwrite``.
-        progress: show a tqdm progress bar.
+        progress: show progress (:func:`videomvs.log.progress`: a bar on a terminal, plain lines elsewhere).
         device: torch device to render on.
         overwrite: replace an existing ``out_dir`` (only after the new scene is complete).
         cpu_threads: torch threads while rendering on the CPU (None = torch's setting), see
@@ -96,8 +96,8 @@ def write_scene(config: SyntheticConfig, out_dir: str | os.PathLike, *, progress
     scene = SyntheticScene(config, device=device, cpu_threads=cpu_threads)
     tmp = Path(tempfile.mkdtemp(prefix=f"{out.name}.tmp-", dir=out.parent))
     try:
-        for frame in tqdm(scene.frames(), total=len(scene), desc=f"synth {out.name}", unit="frame",
-                          disable=not progress):
+        for frame in progress_bar(scene.frames(), total=len(scene), desc=f"synth {out.name}", unit="frame",
+                                  disable=not progress):
             name = f"{frame.index:05d}.png"
             write_png_atomic(tmp / "images" / name, frame.image_hw3)
             write_png_atomic(tmp / "depth" / name, depth_to_mm(frame.depth_hw))
