@@ -10,6 +10,7 @@ mesh at 640×480 in about a second.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -140,89 +141,128 @@ def rasterize_mesh(
     w, h = int(size_wh[0]), int(size_wh[1])
     v = np.asarray(vertices_v3, dtype=np.float64).reshape(-1, 3)
     t = np.asarray(triangles_t3, dtype=np.int64).reshape(-1, 3)
-    if vertex_colors_v3 is None or len(vertex_colors_v3) == 0:
-        colors = np.full((len(v), 3), 0.8)
-    else:
-        colors = np.asarray(vertex_colors_v3)
-        colors = colors / 255.0 if colors.dtype == np.uint8 else colors.astype(np.float64)
-        if colors.shape != v.shape:
-            raise ValueError(f"vertex colours must be V×3 = {v.shape}, got {colors.shape}")
-    K = np.asarray(K_33, dtype=np.float64)
-    cam_T_world = np.linalg.inv(np.asarray(world_T_cam, dtype=np.float64))
+    colors = _vertex_colors(vertex_colors_v3, v.shape)
     zbuf = np.full(h * w, np.inf)
     rgb = np.empty((h * w, 3))
     rgb[:] = np.asarray(background, dtype=np.float64) / 255.0
     if len(t) == 0:
         return _to_image(rgb, h, w), np.zeros((h, w), dtype=bool)
+    faces = _project_faces(v, t, np.asarray(K_33, dtype=np.float64), np.asarray(world_T_cam, dtype=np.float64),
+                           ambient)
+    x0, x1, y0, y1, bucket = _face_boxes(faces, w, h)
+    for level in np.unique(bucket[bucket >= 0]):
+        side = 1 << int(level)
+        ids = np.nonzero(bucket == level)[0]
+        per_batch = max(1, _FRAGMENT_BUDGET // (side * side))
+        for start in range(0, len(ids), per_batch):
+            f = ids[start:start + per_batch]
+            _rasterize_faces(faces, f, side, x0[f], x1[f], y0[f], y1[f], colors, w, zbuf, rgb)
+    covered = np.isfinite(zbuf).reshape(h, w)
+    return _to_image(rgb, h, w), covered
 
+
+@dataclass
+class _Faces:
+    """The front-of-camera triangles of a mesh, projected (T' faces)."""
+
+    t: np.ndarray
+    """T'×3 vertex indices."""
+    tu: np.ndarray
+    """T'×3 pixel column of each corner."""
+    tv: np.ndarray
+    """T'×3 pixel row of each corner."""
+    tz: np.ndarray
+    """T'×3 camera depth of each corner."""
+    area: np.ndarray
+    """T' signed doubled area in pixels."""
+    shade: np.ndarray
+    """T' flat shading factor."""
+
+
+def _vertex_colors(vertex_colors_v3: np.ndarray | None, shape: tuple[int, ...]) -> np.ndarray:
+    """V×3 float colours in [0, 1] (light grey without colours)."""
+    if vertex_colors_v3 is None or len(vertex_colors_v3) == 0:
+        return np.full((shape[0], 3), 0.8)
+    colors = np.asarray(vertex_colors_v3)
+    colors = colors / 255.0 if colors.dtype == np.uint8 else colors.astype(np.float64)
+    if colors.shape != shape:
+        raise ValueError(f"vertex colours must be V×3 = {shape}, got {colors.shape}")
+    return colors
+
+
+def _project_faces(v: np.ndarray, t: np.ndarray, K: np.ndarray, world_T_cam: np.ndarray, ambient: float) -> _Faces:
+    """Project the vertices, drop faces with a corner behind the near plane, shade each face (flat, two-sided,
+    light along the view axis)."""
+    cam_T_world = np.linalg.inv(world_T_cam)
     p = v @ cam_T_world[:3, :3].T + cam_T_world[:3, 3]
     z_v = p[:, 2]
     near = 1e-4
     with np.errstate(divide="ignore", invalid="ignore"):
         u_v = K[0, 0] * p[:, 0] / z_v + K[0, 2]
         y_v = K[1, 1] * p[:, 1] / z_v + K[1, 2]
-    keep = (z_v[t] > near).all(axis=1)
-    t = t[keep]
-    # flat shading per face, two-sided, light along the view axis
+    t = t[(z_v[t] > near).all(axis=1)]
     a, b, c = v[t[:, 0]], v[t[:, 1]], v[t[:, 2]]
     n = np.cross(b - a, c - a)
     n_len = np.linalg.norm(n, axis=1)
-    view_axis = np.asarray(world_T_cam, dtype=np.float64)[:3, 2]  # light along the optical axis
+    view_axis = world_T_cam[:3, 2]  # light along the optical axis
     with np.errstate(divide="ignore", invalid="ignore"):
         cos = np.abs(n @ view_axis) / n_len
     shade = ambient + (1.0 - ambient) * np.nan_to_num(cos, nan=0.0)
-
-    tu, tv, tz = u_v[t], y_v[t], z_v[t]  # T×3 each
-    x0 = np.clip(np.ceil(tu.min(axis=1)), 0, w).astype(np.int64)
-    x1 = np.clip(np.floor(tu.max(axis=1)), -1, w - 1).astype(np.int64)
-    y0 = np.clip(np.ceil(tv.min(axis=1)), 0, h).astype(np.int64)
-    y1 = np.clip(np.floor(tv.max(axis=1)), -1, h - 1).astype(np.int64)
+    tu, tv, tz = u_v[t], y_v[t], z_v[t]
     area = (tu[:, 1] - tu[:, 0]) * (tv[:, 2] - tv[:, 0]) - (tu[:, 2] - tu[:, 0]) * (tv[:, 1] - tv[:, 0])
-    visible = (x1 >= x0) & (y1 >= y0) & (np.abs(area) > 1e-12)
+    return _Faces(t=t, tu=tu, tv=tv, tz=tz, area=area, shade=shade)
+
+
+def _face_boxes(faces: _Faces, w: int, h: int) -> tuple[np.ndarray, ...]:
+    """Each face's pixel bounding box (x0, x1, y0, y1, inclusive) and its size bucket (log2 of the larger side,
+    −1 for faces that cover no pixel)."""
+    x0 = np.clip(np.ceil(faces.tu.min(axis=1)), 0, w).astype(np.int64)
+    x1 = np.clip(np.floor(faces.tu.max(axis=1)), -1, w - 1).astype(np.int64)
+    y0 = np.clip(np.ceil(faces.tv.min(axis=1)), 0, h).astype(np.int64)
+    y1 = np.clip(np.floor(faces.tv.max(axis=1)), -1, h - 1).astype(np.int64)
+    visible = (x1 >= x0) & (y1 >= y0) & (np.abs(faces.area) > 1e-12)
     ext = np.maximum(x1 - x0 + 1, y1 - y0 + 1)
     bucket = np.where(visible, np.ceil(np.log2(np.maximum(ext, 1))).astype(np.int64), -1)
+    return x0, x1, y0, y1, bucket
 
-    for level in np.unique(bucket[bucket >= 0]):
-        side = 1 << int(level)
-        ids = np.nonzero(bucket == level)[0]
-        dy, dx = np.divmod(np.arange(side * side), side)
-        per_batch = max(1, _FRAGMENT_BUDGET // (side * side))
-        for start in range(0, len(ids), per_batch):
-            f = ids[start:start + per_batch]
-            px = x0[f, None] + dx[None, :]
-            py = y0[f, None] + dy[None, :]
-            inside = (px <= x1[f, None]) & (py <= y1[f, None])
-            ua, ub, uc = (tu[f, k, None] for k in range(3))
-            va, vb, vc = (tv[f, k, None] for k in range(3))
-            ar = area[f, None]
-            l0 = ((ub - px) * (vc - py) - (uc - px) * (vb - py)) / ar
-            l1 = ((uc - px) * (va - py) - (ua - px) * (vc - py)) / ar
-            l2 = 1.0 - l0 - l1
-            eps = -1e-9
-            inside &= (l0 >= eps) & (l1 >= eps) & (l2 >= eps)
-            if not inside.any():
-                continue
-            fi, ci = np.nonzero(inside)
-            tri = f[fi]
-            lam = np.stack([l0[fi, ci], l1[fi, ci], l2[fi, ci]], axis=1) / tz[tri]  # perspective-correct
-            inv_z = lam.sum(axis=1)
-            z = 1.0 / inv_z
-            lin = py[fi, ci] * w + px[fi, ci]
-            order = np.lexsort((z, lin))
-            lin_sorted = lin[order]
-            first = np.ones(len(order), dtype=bool)
-            first[1:] = lin_sorted[1:] != lin_sorted[:-1]
-            win = order[first]
-            better = z[win] < zbuf[lin[win]]
-            win = win[better]
-            pix = lin[win]
-            zbuf[pix] = z[win]
-            weights = lam[win] / inv_z[win, None]
-            tri_w = tri[win]
-            col = np.einsum("ik,ikc->ic", weights, colors[t[tri_w]])
-            rgb[pix] = col * shade[tri_w, None]
-    covered = np.isfinite(zbuf).reshape(h, w)
-    return _to_image(rgb, h, w), covered
+
+def _rasterize_faces(faces: _Faces, f: np.ndarray, side: int, x0: np.ndarray, x1: np.ndarray, y0: np.ndarray,
+                     y1: np.ndarray, colors: np.ndarray, w: int, zbuf: np.ndarray, rgb: np.ndarray) -> None:
+    """Rasterise the faces ``f`` (boxes of at most side × side pixels) into ``zbuf`` / ``rgb`` (H·W, in place):
+    the nearest fragment per pixel wins, colours interpolated perspective-correctly."""
+    dy, dx = np.divmod(np.arange(side * side), side)
+    px = x0[:, None] + dx[None, :]
+    py = y0[:, None] + dy[None, :]
+    inside = (px <= x1[:, None]) & (py <= y1[:, None])
+    tu, tv = faces.tu, faces.tv
+    ua, ub, uc = (tu[f, k, None] for k in range(3))
+    va, vb, vc = (tv[f, k, None] for k in range(3))
+    ar = faces.area[f, None]
+    l0 = ((ub - px) * (vc - py) - (uc - px) * (vb - py)) / ar
+    l1 = ((uc - px) * (va - py) - (ua - px) * (vc - py)) / ar
+    l2 = 1.0 - l0 - l1
+    eps = -1e-9
+    inside &= (l0 >= eps) & (l1 >= eps) & (l2 >= eps)
+    if not inside.any():
+        return
+    fi, ci = np.nonzero(inside)
+    tri = f[fi]
+    lam = np.stack([l0[fi, ci], l1[fi, ci], l2[fi, ci]], axis=1) / faces.tz[tri]  # perspective-correct
+    inv_z = lam.sum(axis=1)
+    z = 1.0 / inv_z
+    lin = py[fi, ci] * w + px[fi, ci]
+    order = np.lexsort((z, lin))
+    lin_sorted = lin[order]
+    first = np.ones(len(order), dtype=bool)
+    first[1:] = lin_sorted[1:] != lin_sorted[:-1]
+    win = order[first]
+    win = win[z[win] < zbuf[lin[win]]]
+    pix = lin[win]
+    zbuf[pix] = z[win]
+    weights = lam[win] / inv_z[win, None]
+    tri_w = tri[win]
+    col = np.einsum("ik,ikc->ic", weights, colors[faces.t[tri_w]])
+    rgb[pix] = col * faces.shade[tri_w, None]
 
 
 def _to_image(rgb: np.ndarray, h: int, w: int) -> np.ndarray:
