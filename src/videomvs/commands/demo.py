@@ -109,6 +109,7 @@ def run(cfg: DemoConfig) -> int:
     from videomvs.commands.predict import PredictConfig, resolve_weights
     from videomvs.commands.predict import run as run_predict
     from videomvs.data.scene import load_scene
+    from videomvs.formats.predictions import predictions_path
     from videomvs.io_utils import write_json_atomic, write_png_atomic
     from videomvs.viz.colormap import strip_image
 
@@ -125,13 +126,13 @@ def run(cfg: DemoConfig) -> int:
         rerun=(out / "recording.rrd") if cfg.rerun else None, rerun_recording_id=recording_id, progress=cfg.progress,
         overwrite=cfg.overwrite,
     ))
-    written = [pred_dir / "predictions.npz", pred_dir / "depth", pred_dir / "preview", pred_dir / "metrics.json"]
+    written = [predictions_path(pred_dir), pred_dir / "depth", pred_dir / "preview", pred_dir / "metrics.json"]
     if cfg.rerun:
         written.append(out / "recording.rrd")
 
     # strips of a few keyframes, spread over the sequence, stacked into one picture
     scene = load_scene(scene_dir, check_files=False)
-    with np.load(pred_dir / "predictions.npz") as data:
+    with np.load(predictions_path(pred_dir)) as data:
         names = [str(n) for n in data["names"]]
         depth = data["depth"]
     if not names:

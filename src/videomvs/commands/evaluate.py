@@ -9,7 +9,7 @@ from typing import Annotated, Any
 import tyro
 
 # one reader of prediction folders for every command (fuse and video use it too)
-from videomvs.recon.predictions import PREDICTIONS_FILE, PredictionsError, load_predictions  # noqa: F401
+from videomvs.formats.predictions import PREDICTIONS_FILE, PredictionsError, load_predictions  # noqa: F401
 
 METRICS_FILE = "metrics.json"
 

@@ -93,7 +93,7 @@ def _check_config(cfg: FuseConfig) -> None:
     if cfg.out.exists() and not cfg.out.is_dir():
         raise ConfigError(f"--out {cfg.out} is a file; expected a folder")
     from videomvs.outputs import refuse_overlap
-    from videomvs.recon.predictions import load_predictions, predictions_path
+    from videomvs.formats.predictions import load_predictions, predictions_path
 
     refuse_overlap(cfg.out, scene=cfg.scene)
     if not cfg.ground_truth and not predictions_path(cfg.pred_dir).is_file():
@@ -105,7 +105,7 @@ def _check_config(cfg: FuseConfig) -> None:
 def _frames(cfg: FuseConfig) -> tuple[list[str], Iterator[_Frame], np.ndarray, str]:
     """Names, a lazy frame iterator, the poses and a description of the depth source."""
     from videomvs.data.scene import load_scene
-    from videomvs.recon.predictions import load_predictions, predictions_path
+    from videomvs.formats.predictions import load_predictions, predictions_path
 
     has_predictions = predictions_path(cfg.pred_dir).is_file()
     scene = load_scene(cfg.scene, require_depth=cfg.ground_truth, check_files=False)

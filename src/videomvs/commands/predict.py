@@ -11,6 +11,7 @@ import tyro
 
 from videomvs.config_utils import parse_network_size as parse_size
 from videomvs.errors import ConfigError
+from videomvs.formats.predictions import PREDICTIONS_FILE
 from videomvs.weights import default_input_size, describe_weights, resolve_weights  # noqa: F401 (re-exported)
 
 PREVIEW_RANGE_M = (0.25, 5.0)
@@ -114,7 +115,7 @@ class PredictConfig:
     weights) better on its held-out keyframes."""
 
 
-PREDICT_OUTPUTS = ("predictions.npz", "depth", "preview", "keyframes.txt", "config.json", "metrics.json",
+PREDICT_OUTPUTS = (PREDICTIONS_FILE, "depth", "preview", "keyframes.txt", "config.json", "metrics.json",
                    "adapted.safetensors")
 """Top-level names ``videomvs predict`` writes into --out (replaced as a whole by each run)."""
 
@@ -154,7 +155,7 @@ def run(cfg: PredictConfig) -> int:
         summary = _predict_into(cfg, tmp, tmp / rerun_in_out if rerun_in_out is not None else cfg.rerun)
     if cfg.rerun is not None:
         print(f"wrote {cfg.rerun}")
-    print(f"wrote {cfg.out}/predictions.npz, depth/, preview/, keyframes.txt, config.json"
+    print(f"wrote {cfg.out}/{PREDICTIONS_FILE}, depth/, preview/, keyframes.txt, config.json"
           + (", metrics.json" if summary["metrics"] else "")
           + (", adapted.safetensors" if cfg.adapt == "offline" else ""))
     return 0
@@ -518,9 +519,10 @@ class PredictionWriter:
 
         import numpy as np
 
+        from videomvs.formats.predictions import write_predictions
         from videomvs.io_utils import json_safe, write_json_atomic
         from videomvs.metrics import mean_metrics
-        from videomvs.outputs import RawArray, save_npz_streamed
+        from videomvs.outputs import RawArray
 
         self.close()
         names: list[str] = []
@@ -539,16 +541,11 @@ class PredictionWriter:
                     per_frame.append({"name": record["name"], **record["metrics"]})
         p = self.count
         shape = self.shape if self.shape is not None else tuple(self.predictor.preprocessor.new_size[::-1])
-        save_npz_streamed(self.folder / "predictions.npz", {
-            "names": np.array(names, dtype=str),
-            "depth": RawArray(self._raw_path, np.dtype(np.float32), (p, *shape)),
-            "K": self.predictor.network_K.astype(np.float32),
-            "world_T_cam": np.array(poses, dtype=np.float64).reshape(p, 4, 4),
-            "frame_index": np.array(frame_index, dtype=np.int64),
-            "crop_xy": np.array([self.predictor.preprocessor.crop_x, self.predictor.preprocessor.crop_y],
-                                dtype=np.int64),
-            "measurement_index": np.array(measurement_index, dtype=np.int64).reshape(p, -1),
-        })
+        write_predictions(
+            self.folder, names=names, depth=RawArray(self._raw_path, np.dtype(np.float32), (p, *shape)),
+            K=self.predictor.network_K, world_T_cam=poses, frame_index=frame_index,
+            crop_xy=(self.predictor.preprocessor.crop_x, self.predictor.preprocessor.crop_y),
+            measurement_index=measurement_index)
         self._raw_path.unlink()
         self._frames_path.unlink()
         if not (self.scene.has_depth and p):

@@ -108,7 +108,7 @@ def run(cfg: VideoConfig) -> int:
         raise ConfigError(f"--out {out}: expected a file name ending in .mp4")
 
     refuse_overlap(out, scene=cfg.scene)
-    from videomvs.recon.predictions import load_predictions, predictions_path
+    from videomvs.formats.predictions import load_predictions, predictions_path
 
     if not predictions_path(cfg.pred_dir).is_file():  # its clear error, before FILE.mp4's folder is created
         load_predictions(cfg.pred_dir)
@@ -128,7 +128,7 @@ def _write_video(cfg: VideoConfig, path: Path):
 
     from videomvs.data.scene import load_scene
     from videomvs.errors import ConfigError
-    from videomvs.recon.predictions import load_predictions
+    from videomvs.formats.predictions import load_predictions
     from videomvs.viz.colormap import strip_image
     from videomvs.viz.video import Mp4Writer
 
