@@ -32,6 +32,7 @@ import tyro.constructors
 from videomvs.config_utils import parse_size
 from videomvs.data.scene import read_image_rgb as read_color  # the one colour-image reader (H×W×3 uint8 RGB)
 from videomvs.errors import ConfigError, SceneError
+from videomvs.formats.scene import metres_to_mm
 from videomvs.io_utils import write_json_atomic, write_png_atomic, write_text_atomic
 from videomvs.log import logger
 
@@ -336,14 +337,6 @@ def read_depth_uint16(path: Path) -> np.ndarray:
     if depth.dtype != np.uint16:
         raise SceneError(f"{path}: depth must be a 16-bit PNG, found {depth.dtype}")
     return depth
-
-
-def metres_to_mm(depth_m: np.ndarray) -> np.ndarray:
-    """Float metres to uint16 millimetres, rounded; NaN/inf/negative/too-far (> 65.535 m) become 0."""
-    depth_m = np.asarray(depth_m, dtype=np.float64)
-    mm = np.round(depth_m * 1000.0)
-    mm[~np.isfinite(mm) | (mm < 0) | (mm > 65535)] = 0
-    return mm.astype(np.uint16)
 
 
 def resize_color(image_rgb: np.ndarray, size: tuple[int, int]) -> np.ndarray:

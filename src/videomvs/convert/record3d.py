@@ -34,11 +34,11 @@ from videomvs.convert.common import (
     common_intrinsics,
     frame_name,
     make_K,
-    metres_to_mm,
     pose_from_rt,
     rotation_from_quaternion,
 )
 from videomvs.errors import MissingDependencyError, SceneError
+from videomvs.formats.scene import metres_to_mm
 
 OPTION_NAMES = ("min_confidence", "max_fps")
 LZFSE_MAGICS = (b"bvx2", b"bvx1", b"bvxn", b"bvx-", b"bvx$")

@@ -20,28 +20,11 @@ import torch
 
 from videomvs import __version__
 from videomvs.errors import ConfigError
+from videomvs.formats.scene import metres_to_mm
 from videomvs.io_utils import write_json_atomic, write_png_atomic, write_text_atomic
 from videomvs.log import progress as progress_bar
 from videomvs.synthetic.meshworld import MeshWorld
 from videomvs.synthetic.world import WORLD_OPTIONS, SyntheticConfig, SyntheticScene
-
-#: Largest depth (m) representable as uint16 millimetres; deeper pixels are written as 0 (no value).
-MAX_DEPTH_MM = 65535
-
-
-def depth_to_mm(depth_hw: np.ndarray) -> np.ndarray:
-    """Metres → uint16 millimetres (rounded); non-finite, ≤ 0 or too deep values become 0.
-
-    Args:
-        depth_hw: (H, W) float depth in metres.
-    Returns:
-        (H, W) uint16.
-    """
-    depth_hw = np.asarray(depth_hw, dtype=np.float64)
-    mm = np.round(depth_hw * 1000.0)
-    valid = np.isfinite(mm) & (mm > 0) & (mm <= MAX_DEPTH_MM)
-    return np.where(valid, mm, 0).astype(np.uint16)
-
 
 def rows_text(rows_2d: np.ndarray) -> str:
     """One line per row, numbers as ``%.18e`` separated by spaces (as ``numpy.savetxt`` writes the real data).
@@ -100,7 +83,7 @@ def write_scene(config: SyntheticConfig, out_dir: str | os.PathLike, *, progress
                                   disable=not progress):
             name = f"{frame.index:05d}.png"
             write_png_atomic(tmp / "images" / name, frame.image_hw3)
-            write_png_atomic(tmp / "depth" / name, depth_to_mm(frame.depth_hw))
+            write_png_atomic(tmp / "depth" / name, metres_to_mm(frame.depth_hw))
         write_text_atomic(tmp / "poses.txt", rows_text(scene.world_T_cam.reshape(-1, 16)))
         write_text_atomic(tmp / "K.txt", rows_text(scene.K_33))
         write_json_atomic(tmp / "synthetic.json", scene_summary(scene))
