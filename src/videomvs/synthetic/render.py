@@ -420,9 +420,37 @@ class Renderer:
             raise ValueError(f"camera centre {o} is outside the room [0, {room.size}]")
         rx, ry = self._ray_x, self._ray_y
         d = [R[i][0] * rx + R[i][1] * ry + R[i][2] for i in range(3)]  # (H, W) each, camera z = 1
-        inv = [torch.reciprocal(di) for di in d]
+        prim, depth_flat = self._zbuffer(world_T_cam, o, d)
+        # pass 2, on pixels sorted by primitive
+        sorted_prim, order = torch.sort(prim, stable=True)
+        d_s = [torch.index_select(di.view(-1), 0, order) for di in d]
+        t_s = torch.index_select(depth_flat, 0, order)
+        p_s = torch.stack([o[i] + t_s * d_s[i] for i in range(3)])  # (3, P) world hit points
+        attr = self._surface_attributes(sorted_prim, p_s)
+        # normals facing the camera (two-sided rectangles); footprint → mip level
+        nx, ny, nz = attr[0], attr[1], attr[2]
+        n_dot_d = nx * d_s[0] + ny * d_s[1] + nz * d_s[2]
+        facing = -torch.sign(n_dot_d)
+        normal = (nx * facing, ny * facing, nz * facing)
+        ray_len = torch.sqrt(d_s[0] * d_s[0] + d_s[1] * d_s[1] + d_s[2] * d_s[2])
+        cos = (torch.abs(n_dot_d) / ray_len).clamp(min=0.05)
+        footprint = t_s * ray_len * torch.rsqrt(cos) / (attr[6] * self._focal)
+        level = torch.log2(footprint.clamp(min=1.0))
+        albedo = self.sample_texture(attr[5].long(), attr[3], attr[4], level)  # (3, P)
+        albedo_c = self._modulated_albedo(albedo, p_s)
+        image = self._shade(albedo_c, self._irradiance(normal, p_s), order)
+        return RenderOutput(depth_flat.view(self.height, self.width), image,
+                            prim.view(self.height, self.width))
 
-        # pass 1: z-buffer of float64 keys (depth bits | primitive index)
+    def _zbuffer(self, world_T_cam: np.ndarray, o: tuple[float, ...],
+                 d: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        """Pass 1: the z-buffer of float64 keys (depth bits | primitive index) of the rays ``o + t d``.
+
+        Returns:
+            ``(prim (H·W,) uint8: 0 the room, k the k-th object; depth (H·W,) float32: camera z of the hit)``.
+        """
+        room = self.geometry.room
+        inv = [torch.reciprocal(di) for di in d]
         room_t = torch.minimum(
             torch.minimum(torch.maximum(-o[0] * inv[0], (room.size[0] - o[0]) * inv[0]),
                           torch.maximum(-o[1] * inv[1], (room.size[1] - o[1]) * inv[1])),
@@ -440,15 +468,13 @@ class Renderer:
         bits = keys.view(torch.int64).view(-1)
         prim = (bits & _ID_BITS).to(torch.uint8)
         depth_flat = (bits & ~_ID_BITS).view(torch.float64).float()
+        return prim, depth_flat
 
-        # pass 2, on pixels sorted by primitive
-        n_pix = self.height * self.width
-        sorted_prim, order = torch.sort(prim, stable=True)
+    def _surface_attributes(self, sorted_prim: torch.Tensor, p_s: torch.Tensor) -> torch.Tensor:
+        """The surface attributes at the hit points ``p_s`` (3, P), sorted by primitive: (7, P) rows normal (3),
+        texture coordinates tx, ty, texture index, texel size."""
         counts = torch.bincount(sorted_prim.long(), minlength=len(self.geometry.objects) + 1).tolist()
-        d_s = [torch.index_select(di.view(-1), 0, order) for di in d]
-        t_s = torch.index_select(depth_flat, 0, order)
-        p_s = torch.stack([o[i] + t_s * d_s[i] for i in range(3)])  # (3, P) world hit points
-        attr = torch.empty((7, n_pix), dtype=torch.float32, device=self.device)  # n(3), tx, ty, tex, texel
+        attr = torch.empty((7, self.height * self.width), dtype=torch.float32, device=self.device)
         start = 0
         for k, count in enumerate(counts):
             if count == 0:
@@ -463,18 +489,10 @@ class Renderer:
             normal, tx, ty, tex, texel = values
             for row, value in enumerate((*normal, tx, ty, tex, texel)):
                 attr[row, sl] = value
+        return attr
 
-        # normals facing the camera (two-sided rectangles); footprint → mip level
-        nx, ny, nz = attr[0], attr[1], attr[2]
-        n_dot_d = nx * d_s[0] + ny * d_s[1] + nz * d_s[2]
-        facing = -torch.sign(n_dot_d)
-        nx, ny, nz = nx * facing, ny * facing, nz * facing
-        ray_len = torch.sqrt(d_s[0] * d_s[0] + d_s[1] * d_s[1] + d_s[2] * d_s[2])
-        cos = (torch.abs(n_dot_d) / ray_len).clamp(min=0.05)
-        footprint = t_s * ray_len * torch.rsqrt(cos) / (attr[6] * self._focal)
-        level = torch.log2(footprint.clamp(min=1.0))
-        albedo = self.sample_texture(attr[5].long(), attr[3], attr[4], level)  # (3, P)
-
+    def _modulated_albedo(self, albedo: torch.Tensor, p_s: torch.Tensor) -> list[torch.Tensor]:
+        """The texture albedo (3, P) per channel, modulated by the scene's low-frequency albedo field."""
         field = self.geometry.albedo_field
         albedo_c = [albedo[c] for c in range(3)]
         if field.wave:
@@ -483,7 +501,11 @@ class Renderer:
                 wave = torch.sin(k_vec[0] * p_s[0] + k_vec[1] * p_s[1] + k_vec[2] * p_s[2] + phase)
                 modulation = [modulation[c] + amp[c] * wave for c in range(3)]
             albedo_c = [(albedo_c[c] * modulation[c]).clamp(0.0, 1.0) for c in range(3)]
+        return albedo_c
 
+    def _irradiance(self, normal: tuple[torch.Tensor, ...], p_s: torch.Tensor) -> list[tuple[object, torch.Tensor]]:
+        """Each light with its Lambert term (P,) at the hit points (point lights with their falloff)."""
+        nx, ny, nz = normal
         irradiance = []
         for light in self.geometry.lights:
             if isinstance(light, PointLight):
@@ -496,6 +518,12 @@ class Renderer:
                 irradiance.append((light, torch.relu(nx * lx + ny * ly + nz * lz)))
             else:
                 raise TypeError(f"unsupported light {type(light).__name__}")
+        return irradiance
+
+    def _shade(self, albedo_c: list[torch.Tensor], irradiance: list[tuple[object, torch.Tensor]],
+               order: torch.Tensor) -> torch.Tensor:
+        """The (H, W, 3) image: albedo × sqrt(ambient + Σ lights), back in pixel order."""
+        n_pix = self.height * self.width
         inv_order = torch.empty_like(order)
         inv_order.index_copy_(0, order, torch.arange(n_pix, device=self.device))
         image = torch.empty((self.height, self.width, 3), dtype=torch.float32, device=self.device)
@@ -506,5 +534,4 @@ class Renderer:
             channel_s = albedo_c[c] * (torch.sqrt(torch.relu(shade) + _TINY) if torch.is_tensor(shade)
                                        else math.sqrt(max(shade, 0.0)))
             image[..., c] = torch.index_select(channel_s, 0, inv_order).view(self.height, self.width)
-        return RenderOutput(depth_flat.view(self.height, self.width), image,
-                            prim.view(self.height, self.width))
+        return image
