@@ -23,7 +23,7 @@ import re
 import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Any, Callable, Iterable, Iterator, Literal, Sequence
+from typing import Annotated, Any, Callable, Iterator, Literal, Sequence
 
 import numpy as np
 import tyro
@@ -32,8 +32,8 @@ import tyro.constructors
 from videomvs.config_utils import parse_size
 from videomvs.data.scene import read_image_rgb as read_color  # the one colour-image reader (H×W×3 uint8 RGB)
 from videomvs.errors import ConfigError, SceneError
-from videomvs.formats.scene import metres_to_mm
-from videomvs.io_utils import write_json_atomic, write_png_atomic, write_text_atomic
+from videomvs.formats.scene import DEPTH_DIR, IMAGES_DIR, metres_to_mm, number_g17, write_poses_and_K
+from videomvs.io_utils import write_json_atomic, write_png_atomic
 from videomvs.log import logger
 
 def _size_from_args(args: list[str]) -> tuple[int, int]:
@@ -408,10 +408,6 @@ class Undistorter:
 # ----------------------------------------------------------------------------------------------------------------
 
 
-def _format_row(values: Iterable[float]) -> str:
-    return " ".join("nan" if not math.isfinite(v) else f"{v:.17g}" for v in values)
-
-
 def partial_dir_for(final_dir: Path) -> Path:
     """The hidden temporary folder beside ``final_dir`` where a scene is written before the rename."""
     return final_dir.parent / f"{PARTIAL_PREFIX}{final_dir.name}{PARTIAL_SUFFIX}"
@@ -476,9 +472,9 @@ class SceneWriter:
         self.names: list[str] = []
         if self.tmp_dir.exists():  # left over by an interrupted run: start this scene again
             shutil.rmtree(self.tmp_dir)
-        (self.tmp_dir / "images").mkdir(parents=True)
+        (self.tmp_dir / IMAGES_DIR).mkdir(parents=True)
         if has_depth:
-            (self.tmp_dir / "depth").mkdir()
+            (self.tmp_dir / DEPTH_DIR).mkdir()
 
     def add(self, frame: Frame) -> None:
         """Resize (if asked) and write one frame's image and depth; remember its pose."""
@@ -492,14 +488,14 @@ class SceneWriter:
                              f"{self.src_size[0]}x{self.src_size[1]} (the size the intrinsics are for)")
         if frame.name in self.names:
             raise SceneError(f"{self.final_dir.name}: two frames are named {frame.name}")
-        write_png_atomic(self.tmp_dir / "images" / f"{frame.name}.png", resize_color(image, self.out_size))
+        write_png_atomic(self.tmp_dir / IMAGES_DIR / f"{frame.name}.png", resize_color(image, self.out_size))
         if self.has_depth:
             depth = frame.depth_mm
             if depth is None or depth.dtype != np.uint16 or depth.shape != (h, w):
                 got = "none" if depth is None else f"{depth.dtype} {depth.shape}"
                 raise SceneError(f"{self.final_dir.name}/{frame.name}: depth must be uint16 of shape {(h, w)} "
                                  f"(the image size), got {got}")
-            write_png_atomic(self.tmp_dir / "depth" / f"{frame.name}.png", resize_depth(depth, self.out_size))
+            write_png_atomic(self.tmp_dir / DEPTH_DIR / f"{frame.name}.png", resize_depth(depth, self.out_size))
         self.poses.append(sanitize_pose(frame.world_T_cam))
         self.names.append(frame.name)
 
@@ -507,8 +503,7 @@ class SceneWriter:
         """Write poses.txt, K.txt and conversion.json, validate with ``load_scene``, rename into place."""
         if not self.names:
             raise SceneError(f"{self.final_dir.name}: no frames to write (check --frame-skip and the input)")
-        write_text_atomic(self.tmp_dir / "poses.txt", "".join(_format_row(p.ravel()) + "\n" for p in self.poses))
-        write_text_atomic(self.tmp_dir / "K.txt", "".join(_format_row(row) + "\n" for row in self.K_out))
+        write_poses_and_K(self.tmp_dir, self.poses, self.K_out, number_g17)
         n_invalid = int(sum(not np.all(np.isfinite(p)) for p in self.poses))
         record = dict(info)
         record.update(

@@ -26,12 +26,7 @@ from typing import Sequence
 import numpy as np
 
 from videomvs.errors import SceneError
-
-IMAGE_SUFFIXES: tuple[str, ...] = (".png", ".jpg", ".jpeg")
-"""Accepted colour-image file suffixes (case-insensitive)."""
-
-DEPTH_SUFFIX = ".png"
-"""Depth maps are 16-bit PNGs in millimetres."""
+from videomvs.formats.scene import DEPTH_DIR, DEPTH_SUFFIX, IMAGE_SUFFIXES, IMAGES_DIR, K_FILE, POSES_FILE
 
 ORTHONORMAL_TOL = 1e-3
 """Largest accepted ``max |RᵀR − I|`` of a pose rotation (HoloLens poses are orthonormal to ~1e-5 only)."""
@@ -453,12 +448,12 @@ def load_scene(
         raise SceneError(f"{root}: scene folder does not exist")
     if not root.is_dir():
         raise SceneError(f"{root}: expected a scene folder, found a file")
-    image_paths = _scene_images(root / "images")
-    world_T_cam = _scene_poses(root / "poses.txt", root / "images", image_paths)
-    K_path = root / "K.txt"
+    image_paths = _scene_images(root / IMAGES_DIR)
+    world_T_cam = _scene_poses(root / POSES_FILE, root / IMAGES_DIR, image_paths)
+    K_path = root / K_FILE
     if not K_path.is_file():
         raise SceneError(f"{K_path}: missing K.txt (3×3 intrinsics)")
-    depth_paths = _scene_depth(root / "depth", image_paths, require_depth)
+    depth_paths = _scene_depth(root / DEPTH_DIR, image_paths, require_depth)
 
     if max_frames is not None:
         image_paths = image_paths[:max_frames]

@@ -15,25 +15,15 @@ import shutil
 import tempfile
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from videomvs import __version__
 from videomvs.errors import ConfigError
-from videomvs.formats.scene import metres_to_mm
-from videomvs.io_utils import write_json_atomic, write_png_atomic, write_text_atomic
+from videomvs.formats.scene import DEPTH_DIR, IMAGES_DIR, metres_to_mm, number_e18, write_poses_and_K
+from videomvs.io_utils import write_json_atomic, write_png_atomic
 from videomvs.log import progress as progress_bar
 from videomvs.synthetic.meshworld import MeshWorld
 from videomvs.synthetic.world import WORLD_OPTIONS, SyntheticConfig, SyntheticScene
-
-def rows_text(rows_2d: np.ndarray) -> str:
-    """One line per row, numbers as ``%.18e`` separated by spaces (as ``numpy.savetxt`` writes the real data).
-
-    Args:
-        rows_2d: (R, C) numbers; e.g. (N, 16) flattened poses or a (3, 3) K.
-    """
-    return "".join(" ".join(f"{v:.18e}" for v in row) + "\n" for row in np.asarray(rows_2d, dtype=np.float64))
-
 
 def scene_summary(scene: SyntheticScene) -> dict:
     """What ``synthetic.json`` records: generator, version, config, the room; for the rooms world also the room
@@ -82,10 +72,9 @@ def write_scene(config: SyntheticConfig, out_dir: str | os.PathLike, *, progress
         for frame in progress_bar(scene.frames(), total=len(scene), desc=f"synth {out.name}", unit="frame",
                                   disable=not progress):
             name = f"{frame.index:05d}.png"
-            write_png_atomic(tmp / "images" / name, frame.image_hw3)
-            write_png_atomic(tmp / "depth" / name, metres_to_mm(frame.depth_hw))
-        write_text_atomic(tmp / "poses.txt", rows_text(scene.world_T_cam.reshape(-1, 16)))
-        write_text_atomic(tmp / "K.txt", rows_text(scene.K_33))
+            write_png_atomic(tmp / IMAGES_DIR / name, frame.image_hw3)
+            write_png_atomic(tmp / DEPTH_DIR / name, metres_to_mm(frame.depth_hw))
+        write_poses_and_K(tmp, scene.world_T_cam.reshape(-1, 16), scene.K_33, number_e18)
         write_json_atomic(tmp / "synthetic.json", scene_summary(scene))
         if out.exists():
             old = Path(tempfile.mkdtemp(prefix=f"{out.name}.old-", dir=out.parent))
