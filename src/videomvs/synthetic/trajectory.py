@@ -173,9 +173,38 @@ def generate_trajectory(rng: np.random.Generator, free: FreeSpace, targets: np.n
     """
     if n_frames < 1:
         raise ValueError(f"n_frames must be ≥ 1, got {n_frames}")
-    length = n_frames / fps * speed_range[1] * 1.05 + 1.0
+    path = _camera_path(rng, free, n_frames / fps * speed_range[1] * 1.05 + 1.0)
+    seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
+    arc = np.concatenate([[0.0], np.cumsum(seg)])
+    speeds = _speed_profile(rng, n_frames, fps, speed_range)
+    s = np.concatenate([[0.0], np.cumsum(speeds[:-1] / fps)])
+    s = np.minimum(s, arc[-1])
+    positions = np.stack([np.interp(s, arc, path[:, i]) for i in range(3)], axis=1)
+    yaw, pitch = _view_angles(rng, positions, targets, fps, look_distance, motion)
+
+    yaw = yaw + smooth_noise(rng, n_frames, 0.8 * fps, math.radians(7.0))
+    pitch = pitch + smooth_noise(rng, n_frames, 0.8 * fps, math.radians(3.5))
+    pitch = np.clip(pitch, *(math.radians(a) for a in PITCH_RANGE_DEG))
+    roll_deg, shake_deg = (2.5, 0.15) if motion is None else (motion.roll_std_deg, motion.shake_deg)
+    roll = smooth_noise(rng, n_frames, 1.0 * fps, math.radians(roll_deg))
+    shake = [smooth_noise(rng, n_frames, 0.05 * fps, math.radians(shake_deg)) for _ in range(3)]
+    jitter = np.stack([smooth_noise(rng, n_frames, 0.1 * fps, 0.001) for _ in range(3)], axis=1)
+
+    poses = np.zeros((n_frames, 4, 4))
+    poses[:, 3, 3] = 1.0
+    for i in range(n_frames):
+        poses[i, :3, :3] = look_rotation(yaw[i] + shake[0][i], pitch[i] + shake[1][i], roll[i] + shake[2][i])
+    poses[:, :3, 3] = positions + jitter
+    if motion is not None:
+        poses[:, :3, 3] = motion.adjust_positions(poses[:, :3, 3], speeds, fps)
+    return poses
+
+
+def _camera_path(rng: np.random.Generator, free: FreeSpace, length: float) -> np.ndarray:
+    """A smoothed (Chaikin) random walk through the free space, about ``length`` m long: (N, 3) points. The
+    smoothed path may cut a corner too close: up to 30 tries, the one with the most clearance kept."""
     path, best = None, -1.0
-    for _ in range(30):  # the smoothed path may cut a corner too close: try again, keep the best
+    for _ in range(30):
         way = _waypoints(rng, free, length)
         if way is None:
             continue
@@ -187,14 +216,15 @@ def generate_trajectory(rng: np.random.Generator, free: FreeSpace, targets: np.n
             break
     if path is None:
         raise RuntimeError("no free space for the camera in this room")
-    seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
-    arc = np.concatenate([[0.0], np.cumsum(seg)])
-    speeds = _speed_profile(rng, n_frames, fps, speed_range)
-    s = np.concatenate([[0.0], np.cumsum(speeds[:-1] / fps)])
-    s = np.minimum(s, arc[-1])
-    positions = np.stack([np.interp(s, arc, path[:, i]) for i in range(3)], axis=1)
+    return path
 
-    # view direction: hold, pan (sometimes fast), hold ...
+
+def _view_angles(rng: np.random.Generator, positions: np.ndarray, targets: np.ndarray, fps: float,
+                 look_distance: tuple[float, float],
+                 motion: "MotionProfile | None") -> tuple[np.ndarray, np.ndarray]:
+    """The view direction along the path: hold, pan (sometimes fast), hold ... Returns (yaw, pitch), (N,) each,
+    radians, before the hand's noise."""
+    n_frames = len(positions)
     yaw = np.empty(n_frames)
     pitch = np.empty(n_frames)
     cur_yaw, cur_pitch = _pick_view(rng, positions[0], targets, None, look_distance)
@@ -219,20 +249,4 @@ def generate_trajectory(rng: np.random.Generator, free: FreeSpace, targets: np.n
         pitch[f:f + len(w)] = cur_pitch + (new_pitch - cur_pitch) * w
         cur_yaw, cur_pitch = cur_yaw + turn, new_pitch
         f += len(w)
-
-    yaw = yaw + smooth_noise(rng, n_frames, 0.8 * fps, math.radians(7.0))
-    pitch = pitch + smooth_noise(rng, n_frames, 0.8 * fps, math.radians(3.5))
-    pitch = np.clip(pitch, *(math.radians(a) for a in PITCH_RANGE_DEG))
-    roll_deg, shake_deg = (2.5, 0.15) if motion is None else (motion.roll_std_deg, motion.shake_deg)
-    roll = smooth_noise(rng, n_frames, 1.0 * fps, math.radians(roll_deg))
-    shake = [smooth_noise(rng, n_frames, 0.05 * fps, math.radians(shake_deg)) for _ in range(3)]
-    jitter = np.stack([smooth_noise(rng, n_frames, 0.1 * fps, 0.001) for _ in range(3)], axis=1)
-
-    poses = np.zeros((n_frames, 4, 4))
-    poses[:, 3, 3] = 1.0
-    for i in range(n_frames):
-        poses[i, :3, :3] = look_rotation(yaw[i] + shake[0][i], pitch[i] + shake[1][i], roll[i] + shake[2][i])
-    poses[:, :3, 3] = positions + jitter
-    if motion is not None:
-        poses[:, :3, 3] = motion.adjust_positions(poses[:, :3, 3], speeds, fps)
-    return poses
+    return yaw, pitch
