@@ -332,87 +332,128 @@ def _pending(weak_p: float) -> Material:
 
 def _propose(b: _Builder, kind: str) -> tuple[Primitive, np.ndarray | None] | None:
     """One random object of ``kind`` (with a :func:`_pending` material) and its floor footprint mask (None = does
-    not block the camera)."""
-    rng, (lx, ly, lz) = b.rng, b.size
+    not block the camera); None when the draw does not fit."""
+    rng = b.rng
     if kind == "box_wall":
-        wall, length, inward, along, yaw = _wall_frame(rng, b.size)
-        w, d, h = rng.uniform(0.4, 1.8), rng.uniform(0.3, 0.7), rng.uniform(0.4, 2.1)
-        if w > length - 0.2:
-            return None
-        pos = _wall_origin(wall, b.size) + along * rng.uniform(w / 2 + 0.05, length - w / 2 - 0.05) \
-            + inward * (d / 2 + rng.uniform(0.0, 0.06))
-        if rng.uniform() < 0.2:
-            yaw += rng.uniform(-0.17, 0.17)
-        box = Box((pos[0], pos[1], h / 2), (w / 2, d / 2, h / 2), yaw, _pending(0.12))
-        return box, b.footprint_mask(rect_xy(pos[0], pos[1], w / 2, d / 2, yaw))
+        return _propose_box_wall(b)
     if kind == "box_free":
-        w, d, h = rng.uniform(0.3, 1.2), rng.uniform(0.3, 1.0), rng.uniform(0.3, 1.1)
-        yaw = rng.uniform(-math.pi, math.pi) if rng.uniform() < 0.6 else 0.0
-        x, y = rng.uniform(0.3, lx - 0.3), rng.uniform(0.3, ly - 0.3)
-        rect = rect_xy(x, y, w / 2, d / 2, yaw)
-        if rect.min() < 0.02 or (rect[:, 0] > lx - 0.02).any() or (rect[:, 1] > ly - 0.02).any():
-            return None
-        box = Box((x, y, h / 2), (w / 2, d / 2, h / 2), yaw, _pending(0.12))
-        return box, b.footprint_mask(rect)
+        return _propose_box_free(b)
     if kind in ("box_stack", "sphere", "cylinder") and b.stackable and (kind == "box_stack" or rng.uniform() < 0.35):
-        base = b.stackable[int(rng.integers(len(b.stackable)))]
-        top = base.center[2] + base.half_size[2]
-        room_h = min(base.half_size[0], base.half_size[1])
-        # a point on the base's top face, away from its edges
-        a, c = rng.uniform(-0.6, 0.6, size=2) * np.array(base.half_size[:2])
-        cy_, sy_ = math.cos(base.yaw), math.sin(base.yaw)
-        x, y = base.center[0] + cy_ * a - sy_ * c, base.center[1] + sy_ * a + cy_ * c
-        if kind == "box_stack":
-            hx, hy = rng.uniform(0.05, 0.25), rng.uniform(0.05, 0.25)
-            hz = rng.uniform(0.03, 0.2)
-            if max(hx, hy) > 1.2 * room_h:
-                return None
-            return Box((x, y, top + hz), (hx, hy, hz), base.yaw + rng.uniform(-0.6, 0.6), _pending(0.2)), None
-        if kind == "sphere":
-            r = rng.uniform(0.05, min(0.2, room_h))
-            return Sphere((x, y, top + r), r, _pending(0.2)), None
-        r, hz = rng.uniform(0.04, min(0.15, room_h)), rng.uniform(0.05, 0.25)
-        return Cylinder((x, y, top + hz), r, hz, _pending(0.2)), None
+        return _propose_stacked(b, kind)
     if kind == "box_stack":
         return None
+    if kind in ("sphere", "cylinder"):
+        return _propose_round(b, kind)
+    if kind in ("quad_leaning", "quad_poster"):
+        return _propose_wall_quad(b, kind)
+    if kind == "quad_rug":
+        return _propose_rug(b)
+    return _propose_slanted(b)
+
+
+def _propose_box_wall(b: _Builder) -> tuple[Primitive, np.ndarray | None] | None:
+    """A box against a wall (cupboard, shelf), sometimes slightly turned."""
+    rng = b.rng
+    wall, length, inward, along, yaw = _wall_frame(rng, b.size)
+    w, d, h = rng.uniform(0.4, 1.8), rng.uniform(0.3, 0.7), rng.uniform(0.4, 2.1)
+    if w > length - 0.2:
+        return None
+    pos = _wall_origin(wall, b.size) + along * rng.uniform(w / 2 + 0.05, length - w / 2 - 0.05) \
+        + inward * (d / 2 + rng.uniform(0.0, 0.06))
+    if rng.uniform() < 0.2:
+        yaw += rng.uniform(-0.17, 0.17)
+    box = Box((pos[0], pos[1], h / 2), (w / 2, d / 2, h / 2), yaw, _pending(0.12))
+    return box, b.footprint_mask(rect_xy(pos[0], pos[1], w / 2, d / 2, yaw))
+
+
+def _propose_box_free(b: _Builder) -> tuple[Primitive, np.ndarray | None] | None:
+    """A free-standing box on the floor (table, crate), often turned."""
+    rng, (lx, ly, _) = b.rng, b.size
+    w, d, h = rng.uniform(0.3, 1.2), rng.uniform(0.3, 1.0), rng.uniform(0.3, 1.1)
+    yaw = rng.uniform(-math.pi, math.pi) if rng.uniform() < 0.6 else 0.0
+    x, y = rng.uniform(0.3, lx - 0.3), rng.uniform(0.3, ly - 0.3)
+    rect = rect_xy(x, y, w / 2, d / 2, yaw)
+    if rect.min() < 0.02 or (rect[:, 0] > lx - 0.02).any() or (rect[:, 1] > ly - 0.02).any():
+        return None
+    box = Box((x, y, h / 2), (w / 2, d / 2, h / 2), yaw, _pending(0.12))
+    return box, b.footprint_mask(rect)
+
+
+def _propose_stacked(b: _Builder, kind: str) -> tuple[Primitive, np.ndarray | None] | None:
+    """A small box, sphere or cylinder on top of a stackable box (it does not block the camera)."""
+    rng = b.rng
+    base = b.stackable[int(rng.integers(len(b.stackable)))]
+    top = base.center[2] + base.half_size[2]
+    room_h = min(base.half_size[0], base.half_size[1])
+    # a point on the base's top face, away from its edges
+    a, c = rng.uniform(-0.6, 0.6, size=2) * np.array(base.half_size[:2])
+    cy_, sy_ = math.cos(base.yaw), math.sin(base.yaw)
+    x, y = base.center[0] + cy_ * a - sy_ * c, base.center[1] + sy_ * a + cy_ * c
+    if kind == "box_stack":
+        hx, hy = rng.uniform(0.05, 0.25), rng.uniform(0.05, 0.25)
+        hz = rng.uniform(0.03, 0.2)
+        if max(hx, hy) > 1.2 * room_h:
+            return None
+        return Box((x, y, top + hz), (hx, hy, hz), base.yaw + rng.uniform(-0.6, 0.6), _pending(0.2)), None
+    if kind == "sphere":
+        r = rng.uniform(0.05, min(0.2, room_h))
+        return Sphere((x, y, top + r), r, _pending(0.2)), None
+    r, hz = rng.uniform(0.04, min(0.15, room_h)), rng.uniform(0.05, 0.25)
+    return Cylinder((x, y, top + hz), r, hz, _pending(0.2)), None
+
+
+def _propose_round(b: _Builder, kind: str) -> tuple[Primitive, np.ndarray | None]:
+    """A sphere or a cylinder standing on the floor."""
+    rng, (lx, ly, _) = b.rng, b.size
     if kind == "sphere":
         r = rng.uniform(0.08, 0.4)
         x, y = rng.uniform(r + 0.02, lx - r - 0.02), rng.uniform(r + 0.02, ly - r - 0.02)
         return Sphere((x, y, r), r, _pending(0.12)), b.footprint_mask(circle=(x, y, r))
-    if kind == "cylinder":
-        r, hz = rng.uniform(0.05, 0.35), rng.uniform(0.05, 0.65)
-        x, y = rng.uniform(r + 0.02, lx - r - 0.02), rng.uniform(r + 0.02, ly - r - 0.02)
-        return Cylinder((x, y, hz), r, hz, _pending(0.12)), b.footprint_mask(circle=(x, y, r))
-    if kind in ("quad_leaning", "quad_poster"):
-        wall, length, inward, along, _ = _wall_frame(rng, b.size)
-        w = rng.uniform(0.3, 1.2)
-        if w > length - 0.2:
-            return None
-        base = _wall_origin(wall, b.size) + along * rng.uniform(w / 2 + 0.05, length - w / 2 - 0.05)
-        axis_u = (along[0], along[1], 0.0)
-        if kind == "quad_poster":
-            h = rng.uniform(0.3, min(1.2, lz - 0.6))
-            zc = rng.uniform(0.3 + h / 2, lz - 0.2 - h / 2)
-            pos = base + inward * 0.01
-            quad = Quad((pos[0], pos[1], zc), axis_u, (0.0, 0.0, 1.0), w / 2, h / 2, _pending(0.1))
-            return quad, None
-        length_v = rng.uniform(0.6, min(1.8, lz - 0.3))
-        tilt = rng.uniform(math.radians(8), math.radians(35))  # from vertical
-        foot = length_v * math.sin(tilt)
-        centre_xy = base + inward * (0.02 + foot / 2)
-        axis_v = (-inward[0] * math.sin(tilt), -inward[1] * math.sin(tilt), math.cos(tilt))  # bottom -> top
-        quad = Quad((centre_xy[0], centre_xy[1], length_v * math.cos(tilt) / 2), axis_u, axis_v, w / 2,
-                    length_v / 2, _pending(0.12))
-        return quad, b.footprint_mask(_quad_footprint(quad))
-    if kind == "quad_rug":
-        hu, hv, yaw = rng.uniform(0.4, 1.2), rng.uniform(0.3, 1.0), rng.uniform(-math.pi, math.pi)
-        x, y = rng.uniform(0.5, lx - 0.5), rng.uniform(0.5, ly - 0.5)
-        rect = rect_xy(x, y, hu, hv, yaw)
-        if rect.min() < 0.01 or (rect[:, 0] > lx - 0.01).any() or (rect[:, 1] > ly - 0.01).any():
-            return None
-        c, s = math.cos(yaw), math.sin(yaw)
-        return Quad((x, y, 0.004), (c, s, 0.0), (-s, c, 0.0), hu, hv, _pending(0.1)), None
-    # quad_slanted: a free-standing tilted panel (ramp, easel, tilted table top)
+    r, hz = rng.uniform(0.05, 0.35), rng.uniform(0.05, 0.65)
+    x, y = rng.uniform(r + 0.02, lx - r - 0.02), rng.uniform(r + 0.02, ly - r - 0.02)
+    return Cylinder((x, y, hz), r, hz, _pending(0.12)), b.footprint_mask(circle=(x, y, r))
+
+
+def _propose_wall_quad(b: _Builder, kind: str) -> tuple[Primitive, np.ndarray | None] | None:
+    """A poster on a wall, or a panel leaning against it."""
+    rng, lz = b.rng, b.size[2]
+    wall, length, inward, along, _ = _wall_frame(rng, b.size)
+    w = rng.uniform(0.3, 1.2)
+    if w > length - 0.2:
+        return None
+    base = _wall_origin(wall, b.size) + along * rng.uniform(w / 2 + 0.05, length - w / 2 - 0.05)
+    axis_u = (along[0], along[1], 0.0)
+    if kind == "quad_poster":
+        h = rng.uniform(0.3, min(1.2, lz - 0.6))
+        zc = rng.uniform(0.3 + h / 2, lz - 0.2 - h / 2)
+        pos = base + inward * 0.01
+        quad = Quad((pos[0], pos[1], zc), axis_u, (0.0, 0.0, 1.0), w / 2, h / 2, _pending(0.1))
+        return quad, None
+    length_v = rng.uniform(0.6, min(1.8, lz - 0.3))
+    tilt = rng.uniform(math.radians(8), math.radians(35))  # from vertical
+    foot = length_v * math.sin(tilt)
+    centre_xy = base + inward * (0.02 + foot / 2)
+    axis_v = (-inward[0] * math.sin(tilt), -inward[1] * math.sin(tilt), math.cos(tilt))  # bottom -> top
+    quad = Quad((centre_xy[0], centre_xy[1], length_v * math.cos(tilt) / 2), axis_u, axis_v, w / 2,
+                length_v / 2, _pending(0.12))
+    return quad, b.footprint_mask(_quad_footprint(quad))
+
+
+def _propose_rug(b: _Builder) -> tuple[Primitive, np.ndarray | None] | None:
+    """A rug: a rectangle just above the floor (it does not block the camera)."""
+    rng, (lx, ly, _) = b.rng, b.size
+    hu, hv, yaw = rng.uniform(0.4, 1.2), rng.uniform(0.3, 1.0), rng.uniform(-math.pi, math.pi)
+    x, y = rng.uniform(0.5, lx - 0.5), rng.uniform(0.5, ly - 0.5)
+    rect = rect_xy(x, y, hu, hv, yaw)
+    if rect.min() < 0.01 or (rect[:, 0] > lx - 0.01).any() or (rect[:, 1] > ly - 0.01).any():
+        return None
+    c, s = math.cos(yaw), math.sin(yaw)
+    return Quad((x, y, 0.004), (c, s, 0.0), (-s, c, 0.0), hu, hv, _pending(0.1)), None
+
+
+def _propose_slanted(b: _Builder) -> tuple[Primitive, np.ndarray | None] | None:
+    """A free-standing tilted panel (ramp, easel, tilted table top)."""
+    rng, (lx, ly, _) = b.rng, b.size
     hu, hv = rng.uniform(0.2, 0.7), rng.uniform(0.2, 0.6)
     yaw, tilt = rng.uniform(-math.pi, math.pi), rng.uniform(math.radians(15), math.radians(75))  # from horizontal
     c, s = math.cos(yaw), math.sin(yaw)
