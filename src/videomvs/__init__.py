@@ -16,9 +16,9 @@ and the command line starts fast.
 
 from __future__ import annotations
 
-import importlib
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
+from videomvs._lazy import lazy_exports
 from videomvs._openmp import choose_wait_policy as _choose_wait_policy
 
 # OpenMP threads sleep instead of spin-waiting when other processes are busy on the cores (videomvs._openmp).
@@ -54,14 +54,4 @@ if TYPE_CHECKING:
     from videomvs.weights import bundled_weights, load_weights
 
 
-def __getattr__(name: str) -> Any:
-    module = _LAZY.get(name)
-    if module is None:
-        raise AttributeError(f"module 'videomvs' has no attribute {name!r}")
-    value = getattr(importlib.import_module(module), name)
-    globals()[name] = value  # later accesses skip __getattr__
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(__all__))
+__getattr__, __dir__ = lazy_exports(__name__, _LAZY, __all__, globals())

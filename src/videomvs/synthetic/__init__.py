@@ -11,8 +11,9 @@ The public names (:data:`__all__`) are imported on first access, so the light mo
 
 from __future__ import annotations
 
-import importlib
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
+
+from videomvs._lazy import lazy_exports
 
 _SCENE = "videomvs.synthetic.scene"
 _LAZY: dict[str, str] = {
@@ -86,14 +87,4 @@ if TYPE_CHECKING:
     from videomvs.synthetic.writer import write_scene
 
 
-def __getattr__(name: str) -> Any:
-    module = _LAZY.get(name)
-    if module is None:
-        raise AttributeError(f"module 'videomvs.synthetic' has no attribute {name!r}")
-    value = getattr(importlib.import_module(module), name)
-    globals()[name] = value  # later accesses skip __getattr__
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(__all__))
+__getattr__, __dir__ = lazy_exports(__name__, _LAZY, __all__, globals())
