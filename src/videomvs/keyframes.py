@@ -9,7 +9,8 @@ keyframe, every older buffer entry gets the penalty
 and the ``n = min(N, len(buffer) − 1)`` entries of lowest penalty are the measurement frames, in the order
 ``numpy.argpartition(penalties, n − 1)[:n]`` returns them (the order of the official index files). After more
 than ``lost_after`` (30) consecutive frames without a finite pose the buffer is cleared: tracking is lost and the
-caller must reset any fused state. The index-file format is described in ``docs/scenes.md``.
+caller must reset any fused state. The index-file format is :mod:`videomvs.formats.index_files` (described in
+``docs/scenes.md``).
 """
 
 from __future__ import annotations
@@ -22,11 +23,10 @@ from typing import TYPE_CHECKING, Any, Sequence
 
 import numpy as np
 
+from videomvs.formats.index_files import TRACKING_LOST_LINE, index_line
+
 if TYPE_CHECKING:
     from videomvs.data.scene import Scene
-
-TRACKING_LOST_LINE = "TRACKING LOST"
-"""The line the official simulation writes to an index file when tracking is lost."""
 
 
 @dataclass(frozen=True)
@@ -305,5 +305,5 @@ def keyframe_lines(
         if step.event is KeyframeEvent.TRACKING_LOST:
             lines.append(TRACKING_LOST_LINE)
         elif step.event is KeyframeEvent.KEYFRAME:
-            lines.append(" ".join([frame_names[step.index]] + [frame_names[j] for j in step.measurement_indices]))
+            lines.append(index_line(frame_names[step.index], [frame_names[j] for j in step.measurement_indices]))
     return lines

@@ -18,15 +18,15 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass, field
-from typing import Iterable, Iterator, Literal, Sequence
+from typing import Iterator, Literal, Sequence
 
 import numpy as np
 import torch
 
 from videomvs.data.preprocess import Preprocessor, image_to_tensor
 from videomvs.data.scene import LAST_ROW_TOL, ORTHONORMAL_TOL
-from videomvs.errors import ConfigError, SceneError
-from videomvs.keyframes import TRACKING_LOST_LINE, KeyframeBuffer, KeyframeEvent, KeyframeSettings
+from videomvs.errors import ConfigError
+from videomvs.keyframes import KeyframeBuffer, KeyframeEvent, KeyframeSettings
 from videomvs.models import FusionNet, FusionState, NetworkOutput, PairNet
 from videomvs.models.inference import Precision, for_inference, full_dtype, resolve_precision
 from videomvs.models.networks import StepHooks
@@ -637,31 +637,6 @@ class OnlineDepthPredictor:
 
 
 # ----------------------------------------------------------------------------------------------------------
-def parse_index_lines(lines: Iterable[str], names: Sequence[str], source: str = "index file") -> list[list[str] | None]:
-    """Parse an official keyframe index file: ``REF M1 M2 …`` per line, ``TRACKING LOST`` → None.
-
-    Raises:
-        SceneError: a name that is not in ``names`` (with the line number), or an empty line in the middle.
-    """
-    known = set(names)
-    out: list[list[str] | None] = []
-    for number, raw in enumerate(lines, start=1):
-        line = raw.strip()
-        if not line:
-            continue
-        if line == TRACKING_LOST_LINE:
-            out.append(None)
-            continue
-        parts = line.split()
-        if len(parts) < 2:
-            raise SceneError(f"{source}, line {number}: expected a reference name and ≥ 1 measurement name: {line!r}")
-        unknown = [p for p in parts if p not in known]
-        if unknown:
-            raise SceneError(f"{source}, line {number}: {unknown} are not images of the scene")
-        out.append(parts)
-    return out
-
-
 def predict_scene(
     predictor: OnlineDepthPredictor,
     scene,
@@ -675,8 +650,9 @@ def predict_scene(
     Args:
         predictor: a fresh :class:`OnlineDepthPredictor` for the scene's K and image size.
         scene: a :class:`videomvs.data.scene.Scene`.
-        index_lines: parsed keyframe index lines (:func:`parse_index_lines`); when given they decide which frames are
-            predicted and with which measurement frames (bulk mode), instead of the online buffer.
+        index_lines: parsed keyframe index lines (:func:`videomvs.formats.index_files.parse_index_lines`); when
+            given they decide which frames are predicted and with which measurement frames (bulk mode), instead of
+            the online buffer.
         max_frames: only the first N frames (online mode).
         progress: show a progress bar.
 

@@ -34,17 +34,21 @@ from typing import Any, Callable, Iterable, Sequence
 import numpy as np
 
 from videomvs.errors import ConfigError, SceneError, VideomvsError
+from videomvs.formats.index_files import (
+    INDICES_DIR,
+    TRACKING_LOST_LINE,
+    index_file_name,
+    index_line,
+    index_text,
+    parse_index_lines,
+)
 from videomvs.io_utils import sha256_file
-from videomvs.keyframes import TRACKING_LOST_LINE
 from videomvs.log import logger
 from videomvs.metrics import depth_metrics, mean_metrics
 from videomvs.suite_report import _fmt, study_tables, write_setting_outputs
 
 KEYFRAME_MODES: tuple[str, ...] = ("online", "indices", "every-10", "every-20")
 """Accepted keyframe selections (``every-K`` accepts any K ≥ 1 through :class:`Setting`)."""
-
-INDICES_DIR = "indices"
-"""Folder of official keyframe index files, directly under ROOT (and optionally inside a scene folder)."""
 
 CACHE_VERSION = 1
 """Bumped whenever the cached prediction format or its meaning changes."""
@@ -173,11 +177,6 @@ def discover_scenes(
     return [ref for name in order for ref in found[name]]
 
 
-def index_file_name(dataset: str, scene: str, n_measurement: int) -> str:
-    """The official index file name ``keyframe+DATASET+SCENE+nmeas+N``."""
-    return f"keyframe+{dataset}+{scene}+nmeas+{n_measurement}"
-
-
 def find_index_file(root: str | os.PathLike, ref: SceneRef, n_measurement: int) -> Path:
     """The official keyframe index file of a scene.
 
@@ -242,7 +241,7 @@ def every_k_lines(
             lost = 0
             buffer.append(i)
             if len(buffer) > 1:
-                lines.append(" ".join(names[j] for j in [i, *list(buffer)[:-1]]))
+                lines.append(index_line(names[i], [names[j] for j in list(buffer)[:-1]]))
             i += k
             continue
         lost += 1
@@ -404,7 +403,6 @@ def plan_scene(root: Path, ref: SceneRef, setting: Setting, options: SuiteOption
         SceneError: a malformed scene, a scene without ``depth/``, a missing or malformed index file.
     """
     from videomvs.data.scene import load_scene
-    from videomvs.online import parse_index_lines
 
     if scene is None:
         scene = load_scene(ref.path, require_depth=True, check_files=False, max_frames=options.max_frames)
@@ -429,7 +427,7 @@ def plan_scene(root: Path, ref: SceneRef, setting: Setting, options: SuiteOption
             ]
         source = str(path)
     parsed = parse_index_lines(text_lines, scene.names, source)
-    text = "".join(line.strip() + "\n" for line in text_lines if line.strip())
+    text = index_text(line.strip() for line in text_lines if line.strip())
     return ScenePlan(ref, setting, scene, parsed, text, source)
 
 

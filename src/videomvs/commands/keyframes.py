@@ -37,8 +37,8 @@ class KeyframesConfig:
 def run(cfg: KeyframesConfig) -> int:
     from videomvs.data.scene import load_scene
     from videomvs.errors import ConfigError
-    from videomvs.io_utils import write_text_atomic
-    from videomvs.keyframes import TRACKING_LOST_LINE, keyframe_lines
+    from videomvs.formats.index_files import TRACKING_LOST_LINE, write_index_file
+    from videomvs.keyframes import keyframe_lines
 
     if cfg.measurement_frames < 1:
         raise ConfigError(f"--measurement-frames must be at least 1, got {cfg.measurement_frames}")
@@ -46,7 +46,7 @@ def run(cfg: KeyframesConfig) -> int:
         raise ConfigError(f"--out {cfg.out} is a folder; expected a file name")
     scene = load_scene(cfg.scene, check_files=cfg.check_images, progress=cfg.progress)
     lines = keyframe_lines(scene, cfg.measurement_frames, settings=cfg.buffer)
-    write_text_atomic(cfg.out, "".join(line + "\n" for line in lines))
+    write_index_file(cfg.out, lines)
     n_lost = sum(1 for line in lines if line == TRACKING_LOST_LINE)
     print(
         f"wrote {cfg.out}: {len(lines) - n_lost} keyframes from {len(scene)} frames"

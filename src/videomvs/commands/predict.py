@@ -225,7 +225,7 @@ def _load_scene(cfg: PredictConfig):
     import torch
 
     from videomvs.data.scene import load_scene
-    from videomvs.online import parse_index_lines
+    from videomvs.formats.index_files import parse_index_lines
 
     scene = load_scene(cfg.scene, check_files=True, max_frames=cfg.max_frames, progress=cfg.progress)
     index_lines = None
