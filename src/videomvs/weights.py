@@ -1,8 +1,7 @@
 """The project's weight files: one safetensors file per model with JSON metadata.
 
-Metadata keys (all strings, as safetensors requires): ``format`` (``"videomvs-weights/1"``), ``network``
-(``"pair"`` or ``"fusion"``), ``arch`` (JSON of :class:`videomvs.models.ArchConfig`), ``provenance`` (JSON: where
-the weights come from — trained by the project, imported from the official release, recipe weights…).
+The file format (metadata keys ``format``, ``network``, ``arch``, ``provenance`` and their JSON encoding) is
+:mod:`videomvs.formats.weights`; :data:`FORMAT`, :data:`NETWORKS` and :func:`read_metadata` are importable from here.
 Loading is strict: a missing key, an unexpected key or a shape mismatch is a :class:`WeightsError` that names them.
 
 The module also holds the one rule that picks weights and the network input size for every entry point
@@ -14,22 +13,19 @@ can import it at the top without slowing ``videomvs --help``.
 
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Mapping
 
 from videomvs.errors import WeightsError
+from videomvs.formats.weights import FORMAT, NETWORKS, read_metadata, write_weights_file  # noqa: F401 (re-exported)
 
 if TYPE_CHECKING:
     import torch
 
     from videomvs.models import PairNet
 
-FORMAT = "videomvs-weights/1"
 BUNDLED_DIR = Path(__file__).resolve().parent / "weights"
-NETWORKS: tuple[str, ...] = ("pair", "fusion")
-"""The network names a weights file's ``network`` metadata may hold."""
 DEFAULT_NETWORK_SIZE: tuple[int, int] = (320, 256)
 """(width, height) network input when the weights recommend none: the paper's test size."""
 
@@ -60,9 +56,6 @@ def save_weights(
         The written path.
     """
     import torch
-    from safetensors.torch import save_file
-
-    from videomvs.io_utils import atomic_path
 
     state = {}
     for key, value in model.state_dict().items():
@@ -72,45 +65,8 @@ def save_weights(
             if bool(torch.isfinite(cast).all()) or not bool(torch.isfinite(value).all()):
                 value = cast
         state[key] = value.contiguous()
-    metadata = {
-        "format": FORMAT,
-        "network": model.network_name,
-        "arch": json.dumps(model.arch.to_dict()),
-        "provenance": json.dumps(dict(provenance)),
-    }
-    path = Path(path)
-    with atomic_path(path) as tmp:
-        save_file(state, str(tmp), metadata=metadata)
-    return path
-
-
-def read_metadata(path: str | os.PathLike) -> dict[str, Any]:
-    """The metadata of a weights file with ``arch`` and ``provenance`` decoded from JSON."""
-    from safetensors import safe_open
-
-    path = Path(path)
-    if not path.is_file():
-        raise WeightsError(f"weights file not found: {path}")
-    try:
-        with safe_open(str(path), framework="pt") as fh:
-            meta = dict(fh.metadata() or {})
-    except Exception as exc:  # safetensors raises its own error types for corrupt headers
-        raise WeightsError(f"{path}: not a readable safetensors file ({exc})") from exc
-    if meta.get("format") != FORMAT:
-        raise WeightsError(f"{path}: metadata 'format' is {meta.get('format')!r}, expected {FORMAT!r}")
-    for key in ("network", "arch", "provenance"):
-        if key not in meta:
-            raise WeightsError(f"{path}: metadata lacks {key!r}")
-    if meta["network"] not in NETWORKS:
-        raise WeightsError(
-            f"{path}: metadata 'network' is {meta['network']!r}, expected one of {', '.join(map(repr, NETWORKS))}"
-        )
-    try:
-        meta["arch"] = json.loads(meta["arch"])
-        meta["provenance"] = json.loads(meta["provenance"])
-    except json.JSONDecodeError as exc:
-        raise WeightsError(f"{path}: metadata is not valid JSON ({exc})") from exc
-    return meta
+    return write_weights_file(path, state, network=model.network_name, arch=model.arch.to_dict(),
+                              provenance=provenance)
 
 
 def load_state_dict_strict(model: torch.nn.Module, state: Mapping[str, torch.Tensor], source: str) -> None:
