@@ -8,8 +8,8 @@
   ``REF M1 M2 …`` / ``TRACKING LOST`` lines), written by ``videomvs keyframes`` and the suite's every-K selection and
   read by ``predict --keyframes`` and ``evaluate-suite``.
 * :mod:`videomvs.formats.weights`: the ``.safetensors`` weights file's metadata (``format``, ``network``, ``arch``,
-  ``provenance``), written by :func:`videomvs.weights.save_weights` and read by its :func:`~videomvs.formats.weights.read_metadata` (behind
-  ``load_weights`` and ``resolve_weights``).
+  ``provenance``), written by :func:`videomvs.weights.save_weights` and read by
+  :func:`~videomvs.formats.weights.read_metadata` (behind ``load_weights`` and ``resolve_weights``).
 
 Importing this package is cheap (no torch).
 """
