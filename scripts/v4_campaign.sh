@@ -7,6 +7,12 @@
 # checkpoint (a run killed before its first checkpoint starts again), a finished evaluation is not redone. One
 # core: every command runs with --threads 1 --data.workers 1. Everything goes under $V4_ROOT (runs/v4).
 #
+# Across sessions. A session's machine is new and runs/ is gone, so each arm is trained, evaluated and recorded
+# before the next starts: its result (the validation metrics, the reliance, the CPU, the precision, the wall time)
+# is appended to $V4_RESULTS (benchmarks/results/v4_ablation.jsonl, tracked: commit it), and an arm recorded
+# there with the same step scale is not run again. The fusion arms start from pair-v3's checkpoint, so a session
+# that runs them trains pair-v3 again when its run folder is gone (it is then not recorded twice).
+#
 # Environment:
 #   V4_ROOT          output folder (default runs/v4)
 #   V4_STEPS_SCALE   multiplies every step count (smoke test: 0.01)
@@ -15,10 +21,12 @@
 #   V4_VAL_SEEDS     validation seeds per world (default 4)
 #   V4_ARMS          only these arms (space-separated names; default all)
 #   V4_AMP           --amp of every run (default auto: bf16 on CPUs with native bf16, as v3 ran; else float32)
+#   V4_RESULTS       the arms' results, one JSON line each (default benchmarks/results/v4_ablation.jsonl)
 #   VIDEOMVS, PYTHON the CLI and the interpreter (default .venv/bin/videomvs, .venv/bin/python)
 set -euo pipefail
 
 ROOT=${V4_ROOT:-runs/v4}
+RESULTS=${V4_RESULTS:-benchmarks/results/v4_ablation.jsonl}
 SCALE=${V4_STEPS_SCALE:-1}
 TRAIN_SCENES=${V4_TRAIN_SCENES:-40}
 FRAMES=${V4_FRAMES:-240}
@@ -48,6 +56,15 @@ FUSION_ORDER="fusion-v3-stages fusion-paper-stages"
 steps() { "$PY" -c "import sys; print(max(1, round(float(sys.argv[1]) * float(sys.argv[2]))))" "$1" "$SCALE"; }
 wanted() { [ -z "${V4_ARMS:-}" ] || [[ " $V4_ARMS " == *" $1 "* ]]; }
 log() { echo "[v4 $(date +%H:%M:%S)] $*"; }
+# recorded ARM: the arm has a line in $RESULTS for this step scale
+recorded() {
+  [ -f "$RESULTS" ] && "$PY" - "$RESULTS" "$1" "$SCALE" <<'EOF'
+import json, sys
+path, arm, scale = sys.argv[1], sys.argv[2], float(sys.argv[3])
+rows = [json.loads(line) for line in open(path, encoding="utf-8") if line.strip()]
+sys.exit(0 if any(r["arm"] == arm and float(r["steps_scale"]) == scale for r in rows) else 1)
+EOF
+}
 
 DATA=(--data.synthetic-frames "$FRAMES" --data.synthetic-fps 10 --data.cache-frames 5000 --data.workers 1
       --data.world rooms --data.synthetic-train "$TRAIN_SCENES" --data.val-split "$ROOT/val/val.txt")
@@ -91,24 +108,37 @@ train() {
   echo "wall_s=$((SECONDS - t0)) cpu=$(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | xargs)" >> "$run/.done"
 }
 
-pair_arms() {
-  local n
+# train_pair ARM: the pair arm's training run
+train_pair() {
+  local arm=$1 n opts=()
   n=$(steps 300)
-  for arm in $PAIR_ORDER; do
-    wanted "$arm" || continue
-    local opts=()
-    [ -n "${PAIR_ARMS[$arm]}" ] && opts=(--data.synthetic-options ${PAIR_ARMS[$arm]})
-    train "$ROOT/$arm" pair "${COMMON[@]}" --batch-size 8 --freeze-backbone-steps "$(steps 100)" \
-      --bn-recalibration-batches 10 "${DATA[@]}" "${opts[@]}" --data.val-samples 48 --steps "$n" --lr 4e-4 \
-      --lr-schedule cosine --warmup-steps "$(steps 30)" --val-every "$n" --ckpt-every "$(steps 50)"
-  done
+  [ -n "${PAIR_ARMS[$arm]}" ] && opts=(--data.synthetic-options ${PAIR_ARMS[$arm]})
+  train "$ROOT/$arm" pair "${COMMON[@]}" --batch-size 8 --freeze-backbone-steps "$(steps 100)" \
+    --bn-recalibration-batches 10 "${DATA[@]}" "${opts[@]}" --data.val-samples 48 --steps "$n" --lr 4e-4 \
+    --lr-schedule cosine --warmup-steps "$(steps 30)" --val-every "$n" --ckpt-every "$(steps 50)"
 }
 
+# pair_arms [eval]: train each wanted pair arm not yet recorded; with "eval", evaluate and record it right away
+pair_arms() {
+  for arm in $PAIR_ORDER; do
+    wanted "$arm" || continue
+    if recorded "$arm"; then log "$arm: recorded in $RESULTS, skipped"; continue; fi
+    train_pair "$arm"
+    if [ "${1:-}" = eval ]; then evaluate "$arm" pair; record "$arm"; fi
+  done
+  return 0
+}
+
+# fusion_arms [eval]: the same for the fusion arms (pair-v3 is trained first when its run folder is gone)
 fusion_arms() {
-  local init="$ROOT/pair-v3/checkpoints/best_all.pt"
+  local init="$ROOT/pair-v3/checkpoints/best_all.pt" todo=0
+  for arm in $FUSION_ORDER; do if wanted "$arm" && ! recorded "$arm"; then todo=1; fi; done
+  [ "$todo" = 1 ] || return 0
+  [ -f "$ROOT/pair-v3/.done" ] || train_pair pair-v3
   [ -f "$init" ] || init="$ROOT/pair-v3"
   for arm in $FUSION_ORDER; do
     wanted "$arm" || continue
+    if recorded "$arm"; then log "$arm: recorded in $RESULTS, skipped"; continue; fi
     read -r a b c d <<< "${FUSION_ARMS[$arm]}"
     local total
     total=$(( $(steps "$a") + $(steps "$b") + $(steps "$c") + $(steps "$d") ))
@@ -117,7 +147,9 @@ fusion_arms() {
       --data.val-samples 24 --cell-decoder-steps "$(steps "$a")" --fpn-encoder-steps "$(steps "$b")" \
       --everything-steps "$(steps "$c")" --cell-finetune-steps "$(steps "$d")" --batch-size 2 \
       --val-every "$total" --ckpt-every "$(steps 50)"
+    if [ "${1:-}" = eval ]; then evaluate "$arm" fusion; record "$arm"; fi
   done
+  return 0
 }
 
 # evaluate ARM NETWORK: export, score on the validation set, cost-volume reliance on the first two scenes per world
@@ -150,6 +182,17 @@ eval_all() {
   return 0
 }
 
+# record ARM: append the evaluated arm's result to $RESULTS (once per arm and step scale)
+record() {
+  local arm=$1
+  if recorded "$arm"; then return 0; fi
+  [ -f "$ROOT/eval/$arm/suite/study.md" ] || { log "$arm: not evaluated, not recorded"; return 0; }
+  mkdir -p "$(dirname "$RESULTS")"
+  local recipe="${PAIR_ARMS[$arm]-${FUSION_ARMS[$arm]-}}"
+  "$PY" benchmarks/v4_record.py "$ROOT" "$arm" "$SCALE" "$recipe" >> "$RESULTS"
+  log "$arm: recorded in $RESULTS"
+}
+
 summary() {
   "$PY" - "$ROOT" <<'EOF'
 import csv, glob, json, sys
@@ -177,8 +220,8 @@ case "$what" in
   val) make_val ;;
   pair) make_val; pair_arms ;;
   fusion) make_val; fusion_arms ;;
-  eval) eval_all ;;
-  summary) summary ;;
-  all) make_val; pair_arms; fusion_arms; eval_all; summary ;;
+  eval) eval_all; for arm in $PAIR_ORDER $FUSION_ORDER; do if wanted "$arm"; then record "$arm"; fi; done ;;
+  summary) summary; "$PY" benchmarks/v4_record.py --table "$RESULTS" ;;
+  all) make_val; pair_arms eval; fusion_arms eval; summary; "$PY" benchmarks/v4_record.py --table "$RESULTS" ;;
   *) echo "usage: $0 [val|pair|fusion|eval|summary|all]" >&2; exit 2 ;;
 esac

@@ -1,0 +1,81 @@
+"""The v4 ablation's record of one evaluated arm (issue 26; ``scripts/v4_campaign.sh`` calls it).
+
+    .venv/bin/python benchmarks/v4_record.py ROOT ARM STEPS_SCALE RECIPE >> benchmarks/results/v4_ablation.jsonl
+    .venv/bin/python benchmarks/v4_record.py --table benchmarks/results/v4_ablation.jsonl
+
+A session's machine is new each time and ``runs/`` does not survive it, so what an arm measured is kept as one
+JSON line in a tracked file: the validation metrics of its exported weights (``ROOT/eval/ARM/suite/*/table1.csv``,
+columns ``v3world`` and ``allworld``), the cost-volume reliance of each ``pose_scale`` scene, the training wall time
+(``ROOT/ARM/.done``), and the CPU and training precision it ran with, since arms are comparable only when trained
+the same way (TRAINING.md, "v4 campaign: plan and rules"). ``--table`` prints the recorded arms as a markdown table.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import sys
+from pathlib import Path
+
+METRICS = ("abs_rel", "delta1", "rmse")
+
+
+def arm_record(root: Path, arm: str, steps_scale: float, recipe: str) -> dict:
+    """The record of an evaluated arm (see the module docstring)."""
+    from videomvs.cpu import cpu_capabilities
+
+    eval_dir = root / "eval" / arm
+    tables = sorted(eval_dir.glob("suite/*/table1.csv"))
+    if not tables:
+        raise SystemExit(f"{eval_dir}/suite: no table1.csv (evaluate the arm first)")
+    with open(tables[0], encoding="utf-8", newline="") as f:
+        rows = {r[0]: r[1:] for r in csv.reader(f)}
+    columns = rows["metric"]
+    metrics = {world: {m: float(rows[m][columns.index(world)]) for m in METRICS}
+               for world in ("v3world", "allworld") if world in columns}
+    reliance = {p.stem: json.loads(p.read_text(encoding="utf-8"))["reliance"]
+                for p in sorted(eval_dir.glob("pose_scale-*.json"))}
+    done = root / arm / ".done"
+    fields = dict(kv.split("=", 1) for kv in done.read_text().split() if "=" in kv) if done.is_file() else {}
+    caps = cpu_capabilities()
+    amp = os.environ.get("V4_AMP", "auto")
+    if amp == "auto":
+        amp = "bf16" if caps.native_bf16 else "off"
+    return {"arm": arm, "recipe": recipe, "steps_scale": steps_scale, "metrics": metrics, "reliance": reliance,
+            "wall_s": float(fields.get("wall_s", "nan")), "cpu": caps.describe(), "cpu_kind": caps.kind,
+            "native_bf16": caps.native_bf16, "amp": amp}
+
+
+def table(path: Path) -> str:
+    """The recorded arms as a markdown table."""
+    lines = ["| arm | steps scale | abs-rel v3 / all-options world | δ<1.25 v3 / all | reliance (mean) | CPU, amp | "
+             "training wall |", "|---|---|---|---|---|---|---|"]
+    for line in path.read_text(encoding="utf-8").splitlines():
+        if not line.strip():
+            continue
+        r = json.loads(line)
+        m = r["metrics"]
+        rel = list(r["reliance"].values())
+        mean_rel = sum(rel) / len(rel) if rel else math.nan
+        lines.append(f"| {r['arm']} | {r['steps_scale']} | {m['v3world']['abs_rel']:.4f} / "
+                     f"{m['allworld']['abs_rel']:.4f} | {m['v3world']['delta1']:.3f} / {m['allworld']['delta1']:.3f} "
+                     f"| {mean_rel:.3f} | {r['cpu']}, {r['amp']} | {r['wall_s'] / 60:.0f} min |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str]) -> int:
+    if argv[:1] == ["--table"] and len(argv) == 2:
+        if Path(argv[1]).is_file():
+            print(table(Path(argv[1])))
+        return 0
+    if len(argv) != 4:
+        print(__doc__.strip().splitlines()[2], file=sys.stderr)
+        return 2
+    print(json.dumps(arm_record(Path(argv[0]), argv[1], float(argv[2]), argv[3]), sort_keys=True))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

@@ -1,0 +1,69 @@
+"""scripts/v4_campaign.sh across sessions: each arm is trained, evaluated and recorded in the results file before the
+next; a recorded arm is not run again, even when the run folders are gone (a new session's machine). The CLI is
+replaced by a stand-in that writes what the script reads, so no training runs here."""
+
+from __future__ import annotations
+
+import json
+import os
+import stat
+import subprocess
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
+FAKE_CLI = r"""#!/usr/bin/env bash
+# stand-in for the videomvs CLI: logs its command and writes the files the campaign script reads
+echo "$1" >> "$FAKE_LOG"
+cmd=$1; shift
+out=""; prev=""
+for a in "$@"; do [ "$prev" = "--out" ] && out=$a; prev=$a; done
+case "$cmd" in
+  train) mkdir -p "$out/checkpoints"; echo '{}' > "$out/config.json" ;;
+  export-weights) mkdir -p "$(dirname "$out")"; echo w > "$out" ;;
+  evaluate-suite) mkdir -p "$out/online-nmeas2"; echo study > "$out/study.md"
+    printf 'metric,v3world,allworld,all\nabs_rel,0.25,0.30,0.27\ndelta1,0.6,0.5,0.55\nrmse,1.0,1.2,1.1\n' \
+      > "$out/online-nmeas2/table1.csv" ;;
+  synth) ;;
+esac
+"""
+
+
+def _run(tmp_path: Path, root: Path) -> list[str]:
+    fake = tmp_path / "fake-videomvs"
+    fake.write_text(FAKE_CLI)
+    fake.chmod(fake.stat().st_mode | stat.S_IEXEC)
+    log = tmp_path / "calls.log"
+    log.unlink(missing_ok=True)
+    env = {**os.environ, "VIDEOMVS": str(fake), "PYTHON": sys.executable, "FAKE_LOG": str(log),
+           "V4_ROOT": str(root), "V4_RESULTS": str(tmp_path / "results.jsonl"), "V4_ARMS": "pair-v3 pair-clutter",
+           "V4_VAL_SEEDS": "1", "V4_AMP": "off"}
+    proc = subprocess.run(["bash", str(REPO / "scripts" / "v4_campaign.sh"), "all"], cwd=REPO, env=env,
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    return log.read_text().split() if log.is_file() else []
+
+
+def test_arms_are_recorded_and_not_run_again_in_a_new_session(tmp_path):
+    calls = _run(tmp_path, tmp_path / "session1")
+    assert calls.count("train") == 2 and calls.count("evaluate-suite") == 2
+    # train, evaluate and record one arm before the next
+    first_eval = calls.index("evaluate-suite")
+    assert calls.index("train") < first_eval < len(calls) - 1 - calls[::-1].index("train")
+    rows = [json.loads(line) for line in (tmp_path / "results.jsonl").read_text().splitlines()]
+    assert [r["arm"] for r in rows] == ["pair-v3", "pair-clutter"]
+    assert rows[1]["recipe"] == "clutter" and rows[0]["recipe"] == ""
+    assert rows[0]["metrics"]["allworld"]["abs_rel"] == 0.30 and rows[0]["amp"] == "off"
+    assert rows[0]["steps_scale"] == 1.0 and rows[0]["cpu"]
+
+    assert "train" not in _run(tmp_path, tmp_path / "session1")  # same session: nothing to do
+    assert "train" not in _run(tmp_path, tmp_path / "session2")  # a new machine: run folders gone, results kept
+    assert len((tmp_path / "results.jsonl").read_text().splitlines()) == 2
+
+
+def test_record_table_lists_the_recorded_arms(tmp_path):
+    _run(tmp_path, tmp_path / "root")
+    out = subprocess.run([sys.executable, str(REPO / "benchmarks" / "v4_record.py"), "--table",
+                          str(tmp_path / "results.jsonl")], capture_output=True, text=True, check=True).stdout
+    assert "| pair-v3 | 1.0 | 0.2500 / 0.3000 | 0.600 / 0.500 |" in out and "pair-clutter" in out
