@@ -14,7 +14,7 @@ from videomvs.geometry import inverse_warp
 from videomvs.synthetic.meshes import box_parts, quad_part, transformed, uv_sphere_part
 from videomvs.synthetic.meshworld import MeshPart, MeshWorld, SurfaceMaterial
 from videomvs.synthetic.raycast import MeshRenderer, build_texture_table, texture_pyramid
-from videomvs.synthetic.scene import DirectionalLight, FreeSpace, PointLight
+from videomvs.synthetic.procedural import DirectionalLight, FreeSpace, PointLight
 from videomvs.synthetic.trajectory import look_rotation
 
 W, H = 64, 48

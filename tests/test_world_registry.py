@@ -67,7 +67,7 @@ class _EmptyRoomWorld(ProceduralWorld):
     options = ("glossy",)
 
     def generate(self, rng, config):
-        from videomvs.synthetic.scene import generate_scene
+        from videomvs.synthetic.procedural import generate_scene
 
         return generate_scene(rng, n_objects=0, texture_size=config.texture_size)
 

@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING
 
 from videomvs._lazy import lazy_exports
 
-_SCENE = "videomvs.synthetic.scene"
+_SCENE = "videomvs.synthetic.procedural"
 _LAZY: dict[str, str] = {
     "intrinsics_from_fov": "videomvs.synthetic.intrinsics",
     "sample_intrinsics": "videomvs.synthetic.intrinsics",
@@ -66,7 +66,7 @@ __all__ = [
 if TYPE_CHECKING:
     from videomvs.synthetic.intrinsics import intrinsics_from_fov, sample_intrinsics
     from videomvs.synthetic.render import Renderer, RenderOutput
-    from videomvs.synthetic.scene import (
+    from videomvs.synthetic.procedural import (
         AlbedoField,
         Box,
         Cylinder,

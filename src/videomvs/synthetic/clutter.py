@@ -15,7 +15,7 @@ import math
 import numpy as np
 
 from videomvs.synthetic.meshes import rotation_z
-from videomvs.synthetic.scene import clearance_map, rect_xy
+from videomvs.synthetic.procedural import clearance_map, rect_xy
 
 #: Scale range of clutter items (times their catalog size).
 SCALE_RANGE = (0.7, 1.4)

@@ -20,7 +20,7 @@ import math
 import numpy as np
 
 from videomvs.synthetic.meshes import rotation_z
-from videomvs.synthetic.scene import DirectionalLight, PointLight
+from videomvs.synthetic.procedural import DirectionalLight, PointLight
 
 
 def _sun(b, rng: np.random.Generator) -> DirectionalLight | None:

@@ -22,7 +22,7 @@ from videomvs.synthetic.meshworld import MeshPart
 
 TileSize = float | tuple[float, float] | None
 
-#: Face order of :func:`box_parts` (as :class:`videomvs.synthetic.scene.Room`): floor (−z), ceiling (+z), −x, +x,
+#: Face order of :func:`box_parts` (as :class:`videomvs.synthetic.procedural.Room`): floor (−z), ceiling (+z), −x, +x,
 #: −y, +y.
 BOX_FACES: tuple[str, ...] = ("-z", "+z", "-x", "+x", "-y", "+y")
 

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from videomvs.synthetic.scene import FreeSpace, PointLight
+from videomvs.synthetic.procedural import FreeSpace, PointLight
 
 Vec3 = tuple[float, float, float]
 

@@ -60,7 +60,7 @@ import torch
 from videomvs.geometry._numba import numba  # the work-queue threading layer (see that module)
 from videomvs.synthetic.meshworld import MeshWorld
 from videomvs.synthetic.render import RenderOutput, check_camera
-from videomvs.synthetic.scene import DirectionalLight, PointLight
+from videomvs.synthetic.procedural import DirectionalLight, PointLight
 
 #: Default of ``MeshRenderer(shadows=...)`` (see the module docstring and :class:`MeshRenderer` for the cost).
 DEFAULT_SHADOWS = True

@@ -1,4 +1,4 @@
-"""Vectorized ray casting and Lambertian shading of a :class:`~videomvs.synthetic.scene.SceneGeometry` (torch).
+"""Vectorized ray casting and Lambertian shading of a :class:`~videomvs.synthetic.procedural.SceneGeometry` (torch).
 
 For a camera ``world_T_cam`` and pinhole ``K_33`` every pixel ``(u, v)`` (centres at integer coordinates) casts
 the ray ``C + t·R·K⁻¹(u, v, 1)``. The direction is *not* normalised: its camera-frame z is 1, so the ray
@@ -29,7 +29,7 @@ from typing import Iterator
 import numpy as np
 import torch
 
-from videomvs.synthetic.scene import (
+from videomvs.synthetic.procedural import (
     Box,
     Cylinder,
     DirectionalLight,

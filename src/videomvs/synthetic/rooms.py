@@ -35,7 +35,7 @@ from videomvs.synthetic import assets as assets_mod
 from videomvs.synthetic.clutter import free_spot
 from videomvs.synthetic.meshes import quad_part, rotation_z
 from videomvs.synthetic.meshworld import AssetCredit, MeshPart, MeshWorld, SurfaceMaterial
-from videomvs.synthetic.scene import FreeSpace, PointLight, clearance_map, largest_free_area, rect_xy
+from videomvs.synthetic.procedural import FreeSpace, PointLight, clearance_map, largest_free_area, rect_xy
 
 #: Horizontal side range (m) of the bounding rectangle and height range (m) of the ceiling.
 SIDE_RANGE = (3.0, 7.0)

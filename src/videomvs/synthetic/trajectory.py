@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from videomvs.synthetic.scene import FreeSpace
+from videomvs.synthetic.procedural import FreeSpace
 
 if TYPE_CHECKING:
     from videomvs.synthetic.motion import MotionProfile

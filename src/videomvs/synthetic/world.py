@@ -1,7 +1,7 @@
 """A synthetic scene: a seeded room + trajectory + camera, rendered frame by frame in memory.
 
 The worlds (:data:`~videomvs.synthetic.world_registry.WORLDS`) share the camera, the trajectories and the sensor
-effects: ``procedural`` (analytic primitives with procedural textures, :mod:`videomvs.synthetic.scene`; always
+effects: ``procedural`` (analytic primitives with procedural textures, :mod:`videomvs.synthetic.procedural`; always
 available) and ``rooms`` (furniture models and photo textures from Debian packages as triangle meshes,
 :mod:`videomvs.synthetic.rooms`, ray-cast with Open3D). What differs between them is in
 :mod:`videomvs.synthetic.world_registry`; this module holds the configuration and the shared rendering.
@@ -22,7 +22,7 @@ from videomvs.errors import ConfigError
 from videomvs.synthetic.intrinsics import HFOV_RANGE_DEG, WIDE_HFOV_RANGE_DEG, sample_intrinsics
 from videomvs.synthetic.meshworld import MeshWorld
 from videomvs.synthetic.render import RenderOutput, limit_cpu_threads
-from videomvs.synthetic.scene import GeneratedScene
+from videomvs.synthetic.procedural import GeneratedScene
 from videomvs.synthetic.trajectory import generate_trajectory, smooth_noise
 from videomvs.synthetic.world_registry import WORLDS, get_world, world_specific_options, worlds_with
 
@@ -169,7 +169,7 @@ class SyntheticScene:
         world_T_cam: (N, 4, 4) float64 camera-to-world poses.
         world: the :class:`~videomvs.synthetic.world_registry.World` of ``config.world``.
         generated: the room geometry, free-space map and points of interest: a
-            :class:`~videomvs.synthetic.scene.GeneratedScene` (procedural world) or a
+            :class:`~videomvs.synthetic.procedural.GeneratedScene` (procedural world) or a
             :class:`~videomvs.synthetic.meshworld.MeshWorld` (rooms world).
     """
 

@@ -6,7 +6,7 @@ noise, the sensor options, the writer) is shared and lives in :class:`~videomvs.
 
 Names, since three modules are about a "scene": :mod:`videomvs.synthetic.world` holds the configuration
 (:class:`~videomvs.synthetic.world.SyntheticConfig`) and the rendered video
-(:class:`~videomvs.synthetic.world.SyntheticScene`); :mod:`videomvs.synthetic.scene` is the *procedural* world's
+(:class:`~videomvs.synthetic.world.SyntheticScene`); :mod:`videomvs.synthetic.procedural` is the *procedural* world's
 generator and its primitives; :mod:`videomvs.synthetic.rooms` the *rooms* world's generator;
 :mod:`videomvs.data.scene` reads scene folders on disk (any source, real or synthetic).
 
@@ -27,7 +27,7 @@ if TYPE_CHECKING:
     import torch
 
     from videomvs.synthetic.meshworld import MeshWorld
-    from videomvs.synthetic.scene import GeneratedScene
+    from videomvs.synthetic.procedural import GeneratedScene
     from videomvs.synthetic.world import SyntheticConfig
 
 #: Distances (m) of the points the camera looks at in the rooms world: close-ups of furniture and corners too.
@@ -69,7 +69,7 @@ class World(Protocol):
 
 
 class ProceduralWorld:
-    """Boxes, spheres, cylinders and panels with procedural textures (:mod:`videomvs.synthetic.scene`), ray-cast
+    """Boxes, spheres, cylinders and panels with procedural textures (:mod:`videomvs.synthetic.procedural`), ray-cast
     by torch (:class:`~videomvs.synthetic.render.Renderer`, CPU or CUDA); always available."""
 
     name = "procedural"
@@ -82,7 +82,7 @@ class ProceduralWorld:
         pass
 
     def generate(self, rng, config):
-        from videomvs.synthetic.scene import generate_scene
+        from videomvs.synthetic.procedural import generate_scene
 
         return generate_scene(rng, n_objects=config.n_objects, texture_size=config.texture_size)
 
