@@ -5,9 +5,10 @@
 
 A session's machine is new each time and ``runs/`` does not survive it, so what an arm measured is kept as one
 JSON line in a tracked file: the validation metrics of its exported weights (``ROOT/eval/ARM/suite/*/table1.csv``,
-columns ``v3world`` and ``allworld``), the cost-volume reliance of each ``pose_scale`` scene, the training wall time
-(``ROOT/ARM/.done``), and the CPU and training precision it ran with, since arms are comparable only when trained
-the same way (TRAINING.md, "v4 campaign: plan and rules"). ``--table`` prints the recorded arms as a markdown table.
+columns ``v3world`` and ``allworld``), the cost-volume reliance of each ``pose_scale`` scene, the wall time of the
+training command that finished the arm (``ROOT/ARM/.done``; for a resumed arm only its last segment), and the CPU
+and training precision it ran with, since arms are comparable only when trained the same way (TRAINING.md, "v4
+campaign: plan and rules"). ``--table`` prints the recorded arms as a markdown table.
 """
 
 from __future__ import annotations
@@ -51,7 +52,7 @@ def arm_record(root: Path, arm: str, steps_scale: float, recipe: str) -> dict:
 def table(path: Path) -> str:
     """The recorded arms as a markdown table."""
     lines = ["| arm | steps scale | abs-rel v3 / all-options world | δ<1.25 v3 / all | reliance (mean) | CPU, amp | "
-             "training wall |", "|---|---|---|---|---|---|---|"]
+             "last training segment |", "|---|---|---|---|---|---|---|"]
     for line in path.read_text(encoding="utf-8").splitlines():
         if not line.strip():
             continue
