@@ -218,29 +218,34 @@ def _library_models(path: Path) -> list[FurnitureModel]:
         return []
 
 
-def _jar_models(jar: Path) -> list[FurnitureModel]:
-    """The jar's default catalog models."""
+def _jar_properties(jar: Path, member: str) -> tuple[dict[str, str], set[str]] | None:
+    """The parsed properties file ``member`` of the jar and the jar's member names (None: no such member, or the
+    jar cannot be read)."""
     try:
         with zipfile.ZipFile(jar) as zf:
             names = set(zf.namelist())
-            if _JAR_FURNITURE not in names:
-                return []
-            props = parse_properties(zf.read(_JAR_FURNITURE))
+            if member not in names:
+                return None
+            return parse_properties(zf.read(member)), names
     except (OSError, zipfile.BadZipFile):
+        return None
+
+
+def _jar_models(jar: Path) -> list[FurnitureModel]:
+    """The jar's default catalog models."""
+    found = _jar_properties(jar, _JAR_FURNITURE)
+    if found is None:
         return []
+    props, names = found
     return _catalog_models(props, library=JAR_LIBRARY, archive=jar, licence=LIBRARY_LICENCES[JAR_LIBRARY], names=names)
 
 
 def _jar_textures(jar: Path) -> list[TextureAsset]:
     """The jar's texture catalog (floor, wall, sky …)."""
-    try:
-        with zipfile.ZipFile(jar) as zf:
-            names = set(zf.namelist())
-            if _JAR_TEXTURES not in names:
-                return []
-            props = parse_properties(zf.read(_JAR_TEXTURES))
-    except (OSError, zipfile.BadZipFile):
+    found = _jar_properties(jar, _JAR_TEXTURES)
+    if found is None:
         return []
+    props, names = found
     out: dict[str, TextureAsset] = {}
     for n in _entry_numbers(props):
         member = props.get(f"image#{n}", "").strip().lstrip("/")
