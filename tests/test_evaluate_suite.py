@@ -32,9 +32,9 @@ from videomvs.errors import ConfigError, SceneError
 
 MAX_FRAMES = 25
 SIZE = (128, 96)
+BASE = ["--max-frames", str(MAX_FRAMES), "--size", f"{SIZE[0]}x{SIZE[1]}", "--no-progress", "--threads", "1"]
 # float32 pinned: --dtype auto picks bfloat16 on CPUs with native bf16, and the cache keys below assume float32.
-COMMON = ["--max-frames", str(MAX_FRAMES), "--size", f"{SIZE[0]}x{SIZE[1]}", "--no-progress", "--threads", "1",
-          "--dtype", "float32"]
+COMMON = [*BASE, "--dtype", "float32"]
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -354,9 +354,8 @@ def test_bfloat16_predictions_get_their_own_cache_and_close_tables(suite, main_r
     import shutil
 
     out = shutil.copytree(main_run, tmp_path / "out-bf16")
-    common = [a for a in COMMON if a not in ("--dtype", "float32")]
     args = [suite["root"], "--weights", suite["fusion"], "--out", out, "--datasets", "synthetic",
-            "--keyframes", "every-10", *common]
+            "--keyframes", "every-10", *BASE]
     reference = {r["scene"]: r for r in _read_csv(out / "every-10-nmeas2" / "scenes.csv")}
     status, stdout, _ = _run([*args, "--dtype", "bfloat16"], capsys)
     assert status == 0 and "2 scene run(s) predicted, 0 read from the cache" in stdout  # a new cache key
