@@ -40,6 +40,7 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "mesh-metrics": ("videomvs.commands.mesh_metrics", "MeshMetricsConfig", "accuracy/completeness/F-score of a mesh against a reference"),
     "video": ("videomvs.commands.video", "VideoConfig", "write an mp4 of input | prediction | ground truth | error"),
     "train": ("videomvs.commands.train", "TrainConfig", "train the pair or fusion network"),
+    "prerender": ("videomvs.commands.prerender", "PrerenderConfig", "render a training run's synthetic frames into its --data.frame-cache"),
     "export-weights": ("videomvs.commands.export_weights", "ExportWeightsConfig", "export a training run to safetensors weights"),
     "export-onnx": ("videomvs.commands.export_onnx", "ExportOnnxConfig", "export the networks of one online step as ONNX graphs"),
 }

@@ -85,6 +85,10 @@ class DataConfig:
     options"; rooms-only ones are skipped in procedural scenes of --data.world mix). Default: none."""
     cache_frames: int = 2048
     """Rendered synthetic frames kept in memory per data worker (least recently used are dropped)."""
+    frame_cache: Optional[str] = None
+    """Folder of rendered synthetic frames on disk, shared by runs, resumes and data workers: a frame is rendered
+    once, written there and read back afterwards (same bytes, so training is unchanged). Keyed by each scene's
+    configuration and the renderer's source, so stale frames are never read (videomvs.train.frame_cache)."""
     image_size: Optional[str] = None
     """Network input WIDTHxHEIGHT (multiples of 32); default the preset's training size (paper: 256x256)."""
     crop: bool = True
@@ -367,6 +371,7 @@ RESUME_MUTABLE: frozenset[str] = frozenset(
         "resume", "steps", "cell_decoder_steps", "fpn_encoder_steps", "everything_steps", "cell_finetune_steps",
         "log_every", "preview_every", "val_every", "ckpt_every", "keep_checkpoints", "stop_after", "verify_replicas",
         "threads", "progress", "tensorboard", "data.workers", "data.val_samples",
+        "data.frame_cache", "data.cache_frames",
     }
 )
 """Options that ``--resume`` may change (limits, intervals, resources); any other difference is an error.

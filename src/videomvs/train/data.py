@@ -130,10 +130,13 @@ class SyntheticSource:
 
     Args:
         config: a :class:`videomvs.synthetic.SyntheticConfig`.
-        cache_frames: rendered frames kept (0: no cache).
+        cache_frames: rendered frames kept in memory (0: no cache).
+        frame_cache: a folder of rendered frames on disk (:mod:`videomvs.train.frame_cache`) read before rendering
+            and written after it (None: none).
     """
 
-    def __init__(self, config, *, cache_frames: int = 2048) -> None:  # config: SyntheticConfig
+    def __init__(self, config, *, cache_frames: int = 2048,
+                 frame_cache: str | os.PathLike | None = None) -> None:  # config: SyntheticConfig
         from videomvs.synthetic import SyntheticScene
 
         self.config = config
@@ -144,6 +147,11 @@ class SyntheticSource:
         self.image_size = (int(config.width), int(config.height))
         self.cache_frames = int(cache_frames)
         self._cache: OrderedDict[int, tuple[np.ndarray, np.ndarray]] = OrderedDict()
+        self._disk = None
+        if frame_cache is not None:
+            from videomvs.train.frame_cache import FrameCache
+
+            self._disk = FrameCache(frame_cache, config)
 
     def __len__(self) -> int:
         return len(self.world_T_cam)
@@ -159,17 +167,28 @@ class SyntheticSource:
         if i in self._cache:
             self._cache.move_to_end(i)
             return self._cache[i]
-        if self._scene is None:
-            from videomvs.synthetic import SyntheticScene
-
-            self._scene = SyntheticScene(self.config)
-        image, depth = self._scene.render(i)
-        out = (np.ascontiguousarray(image), np.ascontiguousarray(depth, dtype=np.float32))
+        out = self._disk.load(i) if self._disk is not None else None
+        if out is None:
+            out = self._render(i)
+            if self._disk is not None:
+                self._disk.store(i, *out)
         if self.cache_frames > 0:
             self._cache[i] = out
             while len(self._cache) > self.cache_frames:
                 self._cache.popitem(last=False)
         return out
+
+    def cached_on_disk(self, i: int) -> bool:
+        """Whether frame ``i`` is in the on-disk frame cache (False without one)."""
+        return self._disk is not None and self._disk.path(i).is_file()
+
+    def _render(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        if self._scene is None:
+            from videomvs.synthetic import SyntheticScene
+
+            self._scene = SyntheticScene(self.config)
+        image, depth = self._scene.render(i)
+        return np.ascontiguousarray(image), np.ascontiguousarray(depth, dtype=np.float32)
 
 
 def read_split(path: str | os.PathLike, root: str | os.PathLike | None = None) -> list[Path]:
@@ -682,6 +701,7 @@ def build_sources(
     rooms_fraction: float = 0.5,
     synthetic_options: Sequence[str] = (),
     cache_frames: int = 2048,
+    frame_cache: str | os.PathLike | None = None,
     max_scenes: int | None = None,
     progress: bool = False,
 ) -> list[FrameSource]:
@@ -689,7 +709,8 @@ def build_sources(
 
     ``synthetic_world`` is "procedural", "rooms" or "mix"; with "mix", scene ``i`` comes from the rooms world when
     ``floor((i + 1)·rooms_fraction) > floor(i·rooms_fraction)``, so the two worlds interleave evenly at that ratio.
-    ``synthetic_options`` names world options (:meth:`videomvs.synthetic.SyntheticConfig.with_options`).
+    ``synthetic_options`` names world options (:meth:`videomvs.synthetic.SyntheticConfig.with_options`);
+    ``frame_cache`` is an on-disk folder of rendered frames (:mod:`videomvs.train.frame_cache`).
     """
     from videomvs.log import progress as progress_bar
 
@@ -716,8 +737,21 @@ def build_sources(
                                   texture_size=synthetic_texture_size, fps=synthetic_fps)
             if synthetic_options:
                 cfg = cfg.with_options(tuple(synthetic_options))
-            sources.append(SyntheticSource(cfg, cache_frames=cache_frames))
+            sources.append(SyntheticSource(cfg, cache_frames=cache_frames, frame_cache=frame_cache))
     return sources
+
+
+def source_options(d, progress: bool = False) -> dict:  # d: videomvs.train.config.DataConfig
+    """The keyword arguments of :func:`build_sources` that a :class:`DataConfig` sets (all but the split, root,
+    count and seed, which differ between the training and the validation sources)."""
+    from videomvs.config_utils import parse_size
+
+    return dict(synthetic_frames=d.synthetic_frames,
+                synthetic_size=parse_size(d.synthetic_size, "--data.synthetic-size", multiple=1),
+                synthetic_objects=d.synthetic_objects, synthetic_texture_size=d.synthetic_texture_size,
+                synthetic_fps=d.synthetic_fps, synthetic_world=d.world, rooms_fraction=d.rooms_fraction,
+                cache_frames=d.cache_frames, frame_cache=d.frame_cache, synthetic_options=tuple(d.synthetic_options),
+                max_scenes=d.max_scenes, progress=progress)
 
 
 def scene_world(world: str, i: int, rooms_fraction: float) -> str:

@@ -46,6 +46,7 @@ from videomvs.train.data import (
     build_sources,
     crawl_samples,
     evenly_spaced,
+    source_options,
     worker_init,
 )
 from videomvs.train.distributed import (  # noqa: F401  (parameter_checksum: re-exported for the DDP test)
@@ -88,17 +89,10 @@ class TrainingError(VideomvsError):
 
 def build_datasets(cfg: AnyTrainConfig, progress: bool) -> tuple[TrainingDataset, TrainingDataset | None, str]:
     """Training and (optional) validation datasets, and a one-line summary."""
-    from videomvs.train.config import parse_size
-
     d = cfg.data
     arch = cfg.arch_config()
-    synth_size = parse_size(d.synthetic_size, "--data.synthetic-size", multiple=1)
     length = 2 if cfg.network == "pair" else d.subsequence_length
-    common = dict(synthetic_frames=d.synthetic_frames, synthetic_size=synth_size, synthetic_objects=d.synthetic_objects,
-                  synthetic_texture_size=d.synthetic_texture_size, synthetic_fps=d.synthetic_fps,
-                  synthetic_world=d.world, rooms_fraction=d.rooms_fraction, cache_frames=d.cache_frames,
-                  synthetic_options=tuple(d.synthetic_options),
-                  max_scenes=d.max_scenes, progress=progress)
+    common = source_options(d, progress)
     crawl = dict(min_distance=d.min_pose_distance, max_distance=d.max_pose_distance,
                  pair_min_translation=d.pair_min_translation, translation_ratio=d.subsequence_translation_ratio,
                  crawl_step=d.crawl_step, progress=progress)
