@@ -45,7 +45,14 @@ declare -A PAIR_ARMS=(
   [pair-light]="glossy lighting"
   [pair-all]="$ALL_OPTIONS"
 )
-PAIR_ORDER="pair-v3 pair-clutter pair-surfaces pair-camera pair-light pair-all"
+# pair arms with other training options (the v3 world): name -> extra `videomvs train pair` arguments.
+# pair-scale was added on 2026-12-24, before its run, for the reliance (issue 26, item 2): geometric scale
+# augmentation over 0.5-2.0 for every sample instead of 0.666-1.5 / 0.8-1.25 (TRAINING.md, rule 1 applies).
+declare -A PAIR_EXTRA=(
+  [pair-scale]="--data.scale-range 0.5 2.0 --data.scale-range-narrow None"
+)
+PAIR_ARMS[pair-scale]=""
+PAIR_ORDER="pair-v3 pair-clutter pair-surfaces pair-camera pair-light pair-all pair-scale"
 # fusion arms (from pair-v3's best checkpoint, v3 world): stage steps cell_decoder fpn_encoder everything cell_finetune
 declare -A FUSION_ARMS=(
   [fusion-v3-stages]="21 21 206 52"     # v3's proportions (60/60/600/150 of 870) at 300 steps
@@ -113,6 +120,7 @@ train_pair() {
   local arm=$1 n opts=()
   n=$(steps 300)
   [ -n "${PAIR_ARMS[$arm]}" ] && opts=(--data.synthetic-options ${PAIR_ARMS[$arm]})
+  [ -n "${PAIR_EXTRA[$arm]-}" ] && opts+=(${PAIR_EXTRA[$arm]})
   train "$ROOT/$arm" pair "${COMMON[@]}" --batch-size 8 --freeze-backbone-steps "$(steps 100)" \
     --bn-recalibration-batches 10 "${DATA[@]}" "${opts[@]}" --data.val-samples 48 --steps "$n" --lr 4e-4 \
     --lr-schedule cosine --warmup-steps "$(steps 30)" --val-every "$n" --ckpt-every "$(steps 50)"
@@ -189,6 +197,7 @@ record() {
   [ -f "$ROOT/eval/$arm/suite/study.md" ] || { log "$arm: not evaluated, not recorded"; return 0; }
   mkdir -p "$(dirname "$RESULTS")"
   local recipe="${PAIR_ARMS[$arm]-${FUSION_ARMS[$arm]-}}"
+  [ -n "${PAIR_EXTRA[$arm]-}" ] && recipe="${PAIR_EXTRA[$arm]}"
   "$PY" benchmarks/v4_record.py "$ROOT" "$arm" "$SCALE" "$recipe" >> "$RESULTS"
   log "$arm: recorded in $RESULTS"
 }
