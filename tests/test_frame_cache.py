@@ -120,3 +120,33 @@ def test_training_is_unchanged_by_the_cache_and_a_resume_may_add_it(tmp_path: Pa
     for run in ("part", "cached"):
         got = ckpt_io.load_checkpoint(ckpt_io.latest_checkpoint(tmp_path / run))["model"]
         assert set(got) == set(ref) and all(torch.equal(got[k], ref[k]) for k in ref), run
+
+
+def test_prerender_follows_a_run_so_that_it_renders_nothing(tmp_path: Path, monkeypatch, capsys) -> None:
+    cache, run = tmp_path / "frames", tmp_path / "run"
+    tiny = ["--preset", "small", "--arch.n-planes", "8", "--arch.hyper-channels", "4", "--data.image-size",
+            "64x64", "--data.workers", "0", "--no-progress", "--steps", "4", "--batch-size", "2", "--log-every", "1",
+            "--freeze-backbone-steps", "0", *DATA, "--data.frame-cache", str(cache)]
+    assert cli_main(["train", "pair", "--out", str(run), *tiny, "--stop-after", "1"]) == 0
+    before = set(cache.glob("*/*.npz"))
+    assert cli_main(["prerender", "--run", str(run), "--lead-steps", "0", "--no-progress"]) == 0
+    assert "followed" in capsys.readouterr().out and set(cache.glob("*/*.npz")) > before
+
+    def no_render(self, i):
+        raise AssertionError(f"{self.name} frame {i} was rendered by the training run")
+
+    monkeypatch.setattr(SyntheticSource, "_render", no_render)
+    assert cli_main(["train", "pair", "--out", str(run), "--resume", "--no-progress"]) == 0  # steps 2-4, all cached
+    assert ckpt_io.latest_checkpoint(run).name == "step_000000004.pt"
+
+
+def test_prerender_run_errors(tmp_path: Path, capsys) -> None:
+    assert cli_main(["prerender", "--run", str(tmp_path)]) == 2
+    assert "config.json not found" in capsys.readouterr().err
+    run = tmp_path / "plain"
+    assert cli_main(["train", "pair", "--out", str(run), "--preset", "small", "--arch.n-planes", "8",
+                     "--arch.hyper-channels", "4", "--data.image-size", "64x64", "--data.workers", "0",
+                     "--no-progress", "--steps", "1", "--batch-size", "2", "--freeze-backbone-steps", "0",
+                     *DATA]) == 0
+    assert cli_main(["prerender", "--run", str(run)]) == 2
+    assert "no --data.frame-cache" in capsys.readouterr().err

@@ -754,6 +754,13 @@ def source_options(d, progress: bool = False) -> dict:  # d: videomvs.train.conf
                 max_scenes=d.max_scenes, progress=progress)
 
 
+def crawl_options(d, progress: bool = False) -> dict:  # d: videomvs.train.config.DataConfig
+    """The keyword arguments of :func:`crawl_samples` that a :class:`DataConfig` sets (all but the length)."""
+    return dict(min_distance=d.min_pose_distance, max_distance=d.max_pose_distance,
+                pair_min_translation=d.pair_min_translation, translation_ratio=d.subsequence_translation_ratio,
+                crawl_step=d.crawl_step, progress=progress)
+
+
 def scene_world(world: str, i: int, rooms_fraction: float) -> str:
     """The world of synthetic scene ``i`` for ``--data.world`` (see :func:`build_sources`)."""
     if world != "mix":

@@ -44,6 +44,7 @@ from videomvs.train.data import (
     StreamBatchSampler,
     TrainingDataset,
     build_sources,
+    crawl_options,
     crawl_samples,
     evenly_spaced,
     source_options,
@@ -93,9 +94,7 @@ def build_datasets(cfg: AnyTrainConfig, progress: bool) -> tuple[TrainingDataset
     arch = cfg.arch_config()
     length = 2 if cfg.network == "pair" else d.subsequence_length
     common = source_options(d, progress)
-    crawl = dict(min_distance=d.min_pose_distance, max_distance=d.max_pose_distance,
-                 pair_min_translation=d.pair_min_translation, translation_ratio=d.subsequence_translation_ratio,
-                 crawl_step=d.crawl_step, progress=progress)
+    crawl = crawl_options(d, progress)
     train_sources = build_sources(d.train_split, d.root, d.synthetic_train, d.synthetic_seed, **common)
     train_samples = crawl_samples(train_sources, length, **crawl)
     if not train_samples:
