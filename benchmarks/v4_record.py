@@ -2,6 +2,7 @@
 
     .venv/bin/python benchmarks/v4_record.py ROOT ARM STEPS_SCALE RECIPE >> benchmarks/results/v4_ablation.jsonl
     .venv/bin/python benchmarks/v4_record.py --table benchmarks/results/v4_ablation.jsonl
+    .venv/bin/python benchmarks/v4_record.py --timed RUN ROLE -- COMMAND...     (scripts/v4_long.sh)
 
 A session's machine is new each time and ``runs/`` does not survive it, so what an arm measured is kept as one
 JSON line in a tracked file: the validation metrics of its exported weights (``ROOT/eval/ARM/suite/*/table1.csv``,
@@ -9,6 +10,12 @@ columns ``v3world`` and ``allworld``), the cost-volume reliance of each ``pose_s
 training command that finished the arm (``ROOT/ARM/.done``; for a resumed arm only its last segment), and the CPU
 and training precision it ran with, since arms are comparable only when trained the same way (TRAINING.md, "v4
 campaign: plan and rules"). ``--table`` prints the recorded arms as a markdown table.
+
+``--timed RUN ROLE -- COMMAND...`` runs COMMAND (a training or prerender process of the long runs), forwards
+SIGTERM/SIGINT to it, and appends one line to ``RUN/chunks.jsonl``: the role, the run's newest checkpoint step
+before and after, the wall time, the CPU time of the command and its reaped children (user + system), its exit
+status and the CPU. A record of a run that has chunks carries them, so the campaign's CPU-hours per chunk are kept
+in the tracked results file.
 """
 
 from __future__ import annotations
@@ -41,12 +48,51 @@ def arm_record(root: Path, arm: str, steps_scale: float, recipe: str) -> dict:
     done = root / arm / ".done"
     fields = dict(kv.split("=", 1) for kv in done.read_text().split() if "=" in kv) if done.is_file() else {}
     caps = cpu_capabilities()
+    record = {"arm": arm, "recipe": recipe, "steps_scale": steps_scale, "metrics": metrics, "reliance": reliance,
+              "wall_s": float(fields.get("wall_s", "nan")), "cpu": caps.describe(), "cpu_kind": caps.kind,
+              "native_bf16": caps.native_bf16, "amp": _amp(caps)}
+    chunks = root / arm / "chunks.jsonl"
+    if chunks.is_file():
+        record["chunks"] = [json.loads(line) for line in chunks.read_text(encoding="utf-8").splitlines() if line]
+    return record
+
+
+def _amp(caps) -> str:
     amp = os.environ.get("V4_AMP", "auto")
     if amp == "auto":
         amp = "bf16" if caps.native_bf16 else "off"
-    return {"arm": arm, "recipe": recipe, "steps_scale": steps_scale, "metrics": metrics, "reliance": reliance,
-            "wall_s": float(fields.get("wall_s", "nan")), "cpu": caps.describe(), "cpu_kind": caps.kind,
-            "native_bf16": caps.native_bf16, "amp": amp}
+    return amp
+
+
+def newest_step(run: Path) -> int:
+    """The step of the newest ``RUN/checkpoints/step_*.pt`` (0 without one)."""
+    steps = [int(p.stem.split("_")[1]) for p in (run / "checkpoints").glob("step_*.pt") if p.stem[5:].isdigit()]
+    return max(steps, default=0)
+
+
+def timed(run: Path, role: str, command: list[str]) -> int:
+    """Run ``command``, then append its chunk record to ``run/chunks.jsonl`` (see the module docstring)."""
+    import resource
+    import signal
+    import subprocess
+    import time
+
+    from videomvs.cpu import cpu_capabilities
+
+    start_step, started, t0 = newest_step(run), time.strftime("%Y-%m-%d %H:%M:%S"), time.perf_counter()
+    child = subprocess.Popen(command)
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda number, frame: child.send_signal(number))
+    rc = child.wait()
+    wall_s, usage = time.perf_counter() - t0, resource.getrusage(resource.RUSAGE_CHILDREN)
+    caps = cpu_capabilities()
+    chunk = {"role": role, "started": started, "start_step": start_step, "end_step": newest_step(run),
+             "wall_s": round(wall_s, 1), "cpu_s": round(usage.ru_utime + usage.ru_stime, 1),
+             "rc": rc, "cpu": caps.describe(), "cpu_kind": caps.kind, "amp": _amp(caps)}
+    run.mkdir(parents=True, exist_ok=True)
+    with open(run / "chunks.jsonl", "a", encoding="utf-8") as f:
+        f.write(json.dumps(chunk, sort_keys=True) + "\n")
+    return rc
 
 
 def table(path: Path) -> str:
@@ -67,6 +113,8 @@ def table(path: Path) -> str:
 
 
 def main(argv: list[str]) -> int:
+    if argv[:1] == ["--timed"] and len(argv) >= 5 and argv[3] == "--":
+        return timed(Path(argv[1]), argv[2], argv[4:])
     if argv[:1] == ["--table"] and len(argv) == 2:
         if Path(argv[1]).is_file():
             print(table(Path(argv[1])))

@@ -1,0 +1,161 @@
+#!/usr/bin/env bash
+# The v4 campaign, step 4 of issue 26: the long runs, as legs (TRAINING.md, "v4 campaign: the long runs").
+#
+#   scripts/v4_long.sh [run|baseline|table]      (default: run; from the repository root)
+#
+# run       every leg of LEG_ORDER not recorded yet in $V4L_RESULTS: train (resumed when partial) on core
+#           $V4L_TRAIN_CORE while `videomvs prerender --run` renders the frames of its next batches on core
+#           $V4L_RENDER_CORE, then export, evaluate on the ablation's validation set (runs/v4/val) and record it.
+#           A recorded leg's fp16 weights are written to $V4L_CARRY/LEG.safetensors, the next leg's start.
+# baseline  evaluate the bundled v3 pair and fusion weights the same way (legs v3-pair, v3-fusion)
+# table     the recorded legs, their chunks and the CPU-hours so far
+#
+# Why legs. A session's machine is new and runs/ does not survive it, so the campaign is cut into legs that each
+# fit in one session; a leg is resumable with --resume inside its session (every chunk: the training command's
+# steps, wall and CPU time, and those of its prerender process, go to RUN/chunks.jsonl and into the record). A leg
+# starts from the previous leg's exported weights with a fresh optimiser and a warm-up (a new session may also
+# have another CPU, so bit-exact continuation across sessions is not possible anyway). Only carried weights that
+# beat the previous leg on the validation set are committed (TRAINING.md, rules).
+#
+# Environment: V4L_ROOT (runs/v4-long), V4L_RESULTS (benchmarks/results/v4_long.jsonl), V4L_CARRY (campaign/v4),
+# V4L_TRAIN_CORE (1; "none": not pinned), V4L_RENDER_CORE (0; "none": no prerender process), V4L_LEGS (only these legs), V4_ROOT (runs/v4:
+# where the validation set is), V4_AMP (auto), V4L_STEPS_SCALE (1; smoke test 0.01), V4L_SCENES (200),
+# V4L_FRAMES (120), VIDEOMVS, PYTHON.
+set -euo pipefail
+export OMP_NUM_THREADS=1 NUMBA_NUM_THREADS=1  # one thread per process: training, prerender and evaluation
+
+ROOT=${V4L_ROOT:-runs/v4-long}
+VAL_ROOT=${V4_ROOT:-runs/v4}
+RESULTS=${V4L_RESULTS:-benchmarks/results/v4_long.jsonl}
+CARRY=${V4L_CARRY:-campaign/v4}
+TRAIN_CORE=${V4L_TRAIN_CORE:-1}
+RENDER_CORE=${V4L_RENDER_CORE:-0}
+SCALE=${V4L_STEPS_SCALE:-1}
+VM=${VIDEOMVS:-.venv/bin/videomvs}
+PY=${PYTHON:-.venv/bin/python}
+
+# The campaign world (decided by the ablation's rules 1-2, TRAINING.md): world options and extra data options.
+WORLD_OPTIONS=""
+DATA_EXTRA=""
+
+# legs: name -> network, initial weights, training arguments (steps are multiplied by V4L_STEPS_SCALE)
+declare -A LEG_NET=( [pair-1]=pair )
+declare -A LEG_INIT=( [pair-1]=src/videomvs/weights/pairnet.safetensors )
+declare -A LEG_ARGS=(
+  [pair-1]="--batch-size 8 --freeze-backbone-steps 0 --lr 2e-4 --lr-schedule cosine --warmup-steps @50 --steps @3000 --val-every @250 --bn-recalibration-batches 10"
+)
+LEG_ORDER="pair-1"
+
+log() { echo "[v4-long $(date +%H:%M:%S)] $*"; }
+wanted() { [ -z "${V4L_LEGS:-}" ] || [[ " $V4L_LEGS " == *" $1 "* ]]; }
+steps() { "$PY" -c "import sys; print(max(1, round(float(sys.argv[1]) * float(sys.argv[2]))))" "$1" "$SCALE"; }
+# on CORE: the command prefix that pins a process to CORE (none: not pinned); exec'd, so $! is the process itself
+on() { if [ "$1" = none ]; then echo env; else echo "taskset -c $1"; fi; }
+# scaled ARGS...: the arguments with every @N replaced by N × V4L_STEPS_SCALE
+scaled() { local out=() a; for a in "$@"; do if [[ $a == @* ]]; then out+=("$(steps "${a#@}")"); else out+=("$a"); fi; done
+           echo "${out[@]}"; }
+recorded() {
+  [ -f "$RESULTS" ] && "$PY" - "$RESULTS" "$1" "$SCALE" <<'EOF'
+import json, sys
+path, arm, scale = sys.argv[1], sys.argv[2], float(sys.argv[3])
+rows = [json.loads(line) for line in open(path, encoding="utf-8") if line.strip()]
+sys.exit(0 if any(r["arm"] == arm and float(r["steps_scale"]) == scale for r in rows) else 1)
+EOF
+}
+
+DATA=(--data.world mix --data.rooms-fraction 0.75 --data.synthetic-train "${V4L_SCENES:-200}" --data.synthetic-seed 2000
+      --data.synthetic-frames "${V4L_FRAMES:-120}" --data.synthetic-fps 10 --data.cache-frames 3000 --data.workers 1
+      --data.frame-cache "$ROOT/frames" --data.val-split "$VAL_ROOT/val/val.txt" --data.val-samples 48)
+COMMON=(--preset small --threads 1 --amp "${V4_AMP:-auto}" --arch.backbone efficientnet-lite0 --cost-loss-weight 1.0
+        --preview-every 0 --no-progress --seed 0 --ckpt-every 50 --keep-checkpoints 2)
+
+# train_leg LEG: train (or resume) the leg with a prerender process following it
+train_leg() {
+  local leg=$1 run="$ROOT/$1" resume=() opts=()
+  if [ -f "$run/.done" ]; then log "$leg: trained, skipped"; return 0; fi
+  if compgen -G "$run/checkpoints/step_*.pt" > /dev/null; then resume=(--resume); log "$leg: resuming";
+  else rm -rf "$run"; log "$leg: starting from ${LEG_INIT[$leg]}"; fi
+  [ -n "$WORLD_OPTIONS" ] && opts=(--data.synthetic-options $WORLD_OPTIONS)
+  [ -n "$DATA_EXTRA" ] && opts+=($DATA_EXTRA)
+  # shellcheck disable=SC2046
+  $(on "$TRAIN_CORE") "$PY" benchmarks/v4_record.py --timed "$run" train -- \
+    "$VM" train "${LEG_NET[$leg]}" "${COMMON[@]}" --init-from "${LEG_INIT[$leg]}" "${DATA[@]}" "${opts[@]}" \
+    $(scaled ${LEG_ARGS[$leg]}) --out "$run" "${resume[@]}" &
+  local trainer=$! renderer=""
+  if [ "$RENDER_CORE" != none ]; then
+    while [ ! -f "$run/config.json" ] && kill -0 "$trainer" 2> /dev/null; do sleep 2; done
+    if [ -f "$run/config.json" ]; then
+      $(on "$RENDER_CORE") "$PY" benchmarks/v4_record.py --timed "$run" \
+        prerender -- "$VM" prerender --run "$run" --lead-steps 10 --no-progress &
+      renderer=$!
+    fi
+  fi
+  local rc=0
+  wait "$trainer" || rc=$?
+  if [ -n "$renderer" ]; then kill -TERM "$renderer" 2> /dev/null || true; wait "$renderer" 2> /dev/null || true; fi
+  [ "$rc" = 0 ] || { log "$leg: training stopped with status $rc (resume: run this script again)"; return "$rc"; }
+  local wall
+  wall=$("$PY" -c "import json, sys; print(round(sum(r['wall_s'] for r in map(json.loads, open(sys.argv[1]))
+if r['role'] == 'train')))" "$run/chunks.jsonl")
+  echo "wall_s=$wall cpu=$(grep -m1 'model name' /proc/cpuinfo | cut -d: -f2 | xargs)" > "$run/.done"
+}
+
+# evaluate LEG NETWORK WEIGHTS: score on the validation set and measure the reliance (as the ablation's arms)
+evaluate() {
+  local leg=$1 network=$2 w=$3 out="$ROOT/eval/$1"
+  mkdir -p "$out"
+  [ -f "$out/suite/study.md" ] || "$VM" evaluate-suite "$VAL_ROOT/val" --weights "$w" --network "$network" \
+    --dtype float32 --out "$out/suite"
+  for world in v3world allworld; do
+    for k in 0 1; do
+      local seed=$((1000100 + k)) json="$out/pose_scale-$world-seed$((1000100 + k)).json"
+      [ -d "$VAL_ROOT/val/$world/seed$seed" ] || continue
+      [ -f "$json" ] || "$PY" benchmarks/pose_scale.py "$VAL_ROOT/val/$world/seed$seed" --weights "$w" \
+        --network "$network" --threads 1 --json "$json"
+    done
+  done
+}
+
+record() {  # record LEG RECIPE
+  recorded "$1" && return 0
+  mkdir -p "$(dirname "$RESULTS")"
+  "$PY" benchmarks/v4_record.py "$ROOT" "$1" "$SCALE" "$2" >> "$RESULTS"
+  log "$1: recorded in $RESULTS"
+}
+
+run_legs() {
+  scripts/v4_campaign.sh val  # the validation set (rendered only when missing)
+  for leg in $LEG_ORDER; do
+    wanted "$leg" || continue
+    if recorded "$leg"; then log "$leg: recorded in $RESULTS, skipped"; continue; fi
+    train_leg "$leg"
+    mkdir -p "$ROOT/weights"
+    local w="$ROOT/weights/$leg.safetensors" pick=()
+    [ "${LEG_NET[$leg]}" = pair ] && pick=(--checkpoint best)
+    [ -f "$w" ] || "$VM" export-weights "$ROOT/$leg" "${pick[@]}" --out "$w" --note "v4 campaign leg $leg"
+    evaluate "$leg" "${LEG_NET[$leg]}" "$w"
+    record "$leg" "options: ${WORLD_OPTIONS:-none}; data: ${DATA_EXTRA:-default}; ${LEG_ARGS[$leg]}"
+    mkdir -p "$CARRY"
+    [ -f "$CARRY/$leg.safetensors" ] || "$VM" export-weights "$ROOT/$leg" "${pick[@]}" --fp16 \
+      --out "$CARRY/$leg.safetensors" --note "v4 campaign leg $leg (TRAINING.md, 'v4 campaign: the long runs')"
+  done
+}
+
+baseline() {
+  scripts/v4_campaign.sh val
+  local net
+  for net in pair fusion; do
+    wanted "v3-$net" || continue
+    recorded "v3-$net" && continue
+    evaluate "v3-$net" "$net" "src/videomvs/weights/${net}net.safetensors"
+    record "v3-$net" "the bundled v3 $net weights (no training)"
+  done
+}
+
+what=${1:-run}
+case "$what" in
+  run) run_legs ;;
+  baseline) baseline ;;
+  table) "$PY" benchmarks/v4_record.py --table "$RESULTS" ;;
+  *) echo "usage: $0 [run|baseline|table]" >&2; exit 2 ;;
+esac

@@ -1,0 +1,92 @@
+"""scripts/v4_long.sh (the v4 campaign's long legs): a leg trains with a prerender process following it, is
+exported, evaluated, recorded with its chunks (steps, wall and CPU time per process) and carried as fp16 weights for
+the next leg; a killed leg resumes; a recorded leg is not run again in a new session. The CLI is a stand-in."""
+
+from __future__ import annotations
+
+import json
+import os
+import stat
+import subprocess
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
+FAKE_CLI = r"""#!/usr/bin/env bash
+echo "$1 $*" >> "$FAKE_LOG"
+cmd=$1; shift
+out=""; prev=""; run=""; resume=0; steps=0
+for a in "$@"; do
+  [ "$prev" = "--out" ] && out=$a; [ "$prev" = "--run" ] && run=$a; [ "$prev" = "--steps" ] && steps=$a
+  [ "$a" = "--resume" ] && resume=1; prev=$a
+done
+case "$cmd" in
+  train) mkdir -p "$out/checkpoints"; echo '{}' > "$out/config.json"
+    if [ "$resume" = 0 ] && [ -n "${FAKE_DIE:-}" ]; then touch "$out/checkpoints/step_000000002.pt"; sleep 1; exit 137; fi
+    sleep 1; touch "$out/checkpoints/step_$(printf %09d "$steps").pt" ;;
+  prerender) [ -f "$run/config.json" ] || exit 3; trap 'exit 143' TERM; while true; do sleep 0.1; done ;;
+  export-weights) mkdir -p "$(dirname "$out")"; echo w > "$out" ;;
+  evaluate-suite) mkdir -p "$out/online-nmeas2"; echo study > "$out/study.md"
+    printf 'metric,v3world,allworld,all\nabs_rel,0.25,0.30,0.27\ndelta1,0.6,0.5,0.55\nrmse,1.0,1.2,1.1\n' \
+      > "$out/online-nmeas2/table1.csv" ;;
+  synth) ;;
+esac
+"""
+
+
+def _run(tmp_path: Path, root: Path, *, what: str = "run", **env_extra: str) -> tuple[int, list[str]]:
+    fake = tmp_path / "fake-videomvs"
+    fake.write_text(FAKE_CLI)
+    fake.chmod(fake.stat().st_mode | stat.S_IEXEC)
+    log = tmp_path / "calls.log"
+    log.unlink(missing_ok=True)
+    env = {**os.environ, "VIDEOMVS": str(fake), "PYTHON": sys.executable, "FAKE_LOG": str(log),
+           "V4L_ROOT": str(root), "V4_ROOT": str(root / "ablation"), "V4L_RESULTS": str(tmp_path / "long.jsonl"),
+           "V4L_CARRY": str(tmp_path / "carry"), "V4L_TRAIN_CORE": "none", "V4L_RENDER_CORE": "none",
+           "V4_VAL_SEEDS": "1", "V4_AMP": "off", **env_extra}
+    proc = subprocess.run(["bash", str(REPO / "scripts" / "v4_long.sh"), what], cwd=REPO, env=env,
+                          capture_output=True, text=True, timeout=120)
+    calls = log.read_text().splitlines() if log.is_file() else []
+    return proc.returncode, calls
+
+
+def test_a_leg_is_trained_with_prerender_recorded_carried_and_not_run_again(tmp_path):
+    rc, calls = _run(tmp_path, tmp_path / "s1", V4L_RENDER_CORE="0")
+    assert rc == 0
+    names = [c.split()[0] for c in calls]
+    assert names.count("train") == 1 and names.count("prerender") == 1 and names.count("evaluate-suite") == 1
+    train = next(c for c in calls if c.startswith("train"))
+    assert "--init-from src/videomvs/weights/pairnet.safetensors" in train and "--steps 3000" in train
+    assert "--data.frame-cache" in train and "--data.synthetic-train 200" in train
+    row = json.loads((tmp_path / "long.jsonl").read_text())
+    assert row["arm"] == "pair-1" and row["metrics"]["v3world"]["abs_rel"] == 0.25
+    roles = {c["role"]: c for c in row["chunks"]}
+    assert set(roles) == {"train", "prerender"}
+    assert roles["train"]["start_step"] == 0 and roles["train"]["end_step"] == 3000 and roles["train"]["rc"] == 0
+    assert roles["prerender"]["rc"] == 143 and roles["train"]["wall_s"] >= 1.0  # stopped when training ended
+    assert (tmp_path / "carry" / "pair-1.safetensors").is_file()
+    assert any("--fp16" in c for c in calls if c.startswith("export-weights"))
+    rc, calls = _run(tmp_path, tmp_path / "s2")  # a new session: the run folders are gone, the record is kept
+    assert rc == 0 and not any(c.startswith("train") for c in calls)
+
+
+def test_a_killed_leg_stops_the_chain_and_resumes(tmp_path):
+    rc, calls = _run(tmp_path, tmp_path / "s1", FAKE_DIE="1", V4L_STEPS_SCALE="0.01")
+    assert rc == 137 and not (tmp_path / "long.jsonl").exists()
+    assert not (tmp_path / "s1" / "pair-1" / ".done").exists()
+    rc, calls = _run(tmp_path, tmp_path / "s1", V4L_STEPS_SCALE="0.01")
+    assert rc == 0
+    train = next(c for c in calls if c.startswith("train"))
+    assert "--resume" in train and "--steps 30" in train and "--warmup-steps 1" in train
+    chunks = json.loads((tmp_path / "long.jsonl").read_text())["chunks"]
+    assert [(c["start_step"], c["end_step"], c["rc"]) for c in chunks] == [(0, 2, 137), (2, 30, 0)]
+
+
+def test_baseline_records_the_bundled_weights(tmp_path):
+    rc, calls = _run(tmp_path, tmp_path / "s1", what="baseline")
+    assert rc == 0
+    suites = [c for c in calls if c.startswith("evaluate-suite")]
+    assert len(suites) == 2 and "pairnet.safetensors" in suites[0] and "fusionnet.safetensors" in suites[1]
+    rows = [json.loads(line) for line in (tmp_path / "long.jsonl").read_text().splitlines()]
+    assert [r["arm"] for r in rows] == ["v3-pair", "v3-fusion"]
