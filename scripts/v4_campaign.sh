@@ -34,6 +34,8 @@ VAL_FRAMES=${V4_VAL_FRAMES:-120}
 VAL_SEEDS=${V4_VAL_SEEDS:-4}
 VM=${VIDEOMVS:-.venv/bin/videomvs}
 PY=${PYTHON:-.venv/bin/python}
+# shellcheck source=scripts/v4_lib.sh
+source "$(dirname "${BASH_SOURCE[0]}")/v4_lib.sh"
 ALL_OPTIONS="clutter photo_surfaces glossy lighting handheld wide_fov sensor rolling_shutter"
 
 # pair arms: name -> world options (the v3 recipe otherwise; same seeds, so the same data order)
@@ -64,14 +66,7 @@ steps() { "$PY" -c "import sys; print(max(1, round(float(sys.argv[1]) * float(sy
 wanted() { [ -z "${V4_ARMS:-}" ] || [[ " $V4_ARMS " == *" $1 "* ]]; }
 log() { echo "[v4 $(date +%H:%M:%S)] $*"; }
 # recorded ARM: the arm has a line in $RESULTS for this step scale
-recorded() {
-  [ -f "$RESULTS" ] && "$PY" - "$RESULTS" "$1" "$SCALE" <<'EOF'
-import json, sys
-path, arm, scale = sys.argv[1], sys.argv[2], float(sys.argv[3])
-rows = [json.loads(line) for line in open(path, encoding="utf-8") if line.strip()]
-sys.exit(0 if any(r["arm"] == arm and float(r["steps_scale"]) == scale for r in rows) else 1)
-EOF
-}
+recorded() { v4_recorded "$RESULTS" "$1" "$SCALE"; }
 
 DATA=(--data.synthetic-frames "$FRAMES" --data.synthetic-fps 10 --data.cache-frames 5000 --data.workers 1
       --data.world rooms --data.synthetic-train "$TRAIN_SCENES" --data.val-split "$ROOT/val/val.txt")
@@ -171,17 +166,7 @@ evaluate() {
     [ "$network" = pair ] && pick=(--checkpoint best)
     "$VM" export-weights "$run" "${pick[@]}" --out "$w" --note "v4 ablation arm $arm"
   fi
-  if [ ! -f "$out/suite/study.md" ]; then
-    "$VM" evaluate-suite "$ROOT/val" --weights "$w" --network "$network" --dtype float32 --out "$out/suite"
-  fi
-  for world in v3world allworld; do
-    for k in 0 1; do
-      local seed=$((1000100 + k)) json="$out/pose_scale-$world-seed$((1000100 + k)).json"
-      [ -d "$ROOT/val/$world/seed$seed" ] || continue
-      [ -f "$json" ] || "$PY" benchmarks/pose_scale.py "$ROOT/val/$world/seed$seed" --weights "$w" \
-        --network "$network" --threads 1 --json "$json"
-    done
-  done
+  v4_score "$out" "$ROOT/val" "$network" "$w"
 }
 
 eval_all() {

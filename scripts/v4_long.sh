@@ -33,6 +33,8 @@ RENDER_CORE=${V4L_RENDER_CORE:-0}
 SCALE=${V4L_STEPS_SCALE:-1}
 VM=${VIDEOMVS:-.venv/bin/videomvs}
 PY=${PYTHON:-.venv/bin/python}
+# shellcheck source=scripts/v4_lib.sh
+source "$(dirname "${BASH_SOURCE[0]}")/v4_lib.sh"
 
 # The campaign world (decided by the ablation's rules 1-2, TRAINING.md): world options and extra data options.
 WORLD_OPTIONS=""
@@ -54,14 +56,7 @@ on() { if [ "$1" = none ]; then echo env; else echo "taskset -c $1"; fi; }
 # scaled ARGS...: the arguments with every @N replaced by N × V4L_STEPS_SCALE
 scaled() { local out=() a; for a in "$@"; do if [[ $a == @* ]]; then out+=("$(steps "${a#@}")"); else out+=("$a"); fi; done
            echo "${out[@]}"; }
-recorded() {
-  [ -f "$RESULTS" ] && "$PY" - "$RESULTS" "$1" "$SCALE" <<'EOF'
-import json, sys
-path, arm, scale = sys.argv[1], sys.argv[2], float(sys.argv[3])
-rows = [json.loads(line) for line in open(path, encoding="utf-8") if line.strip()]
-sys.exit(0 if any(r["arm"] == arm and float(r["steps_scale"]) == scale for r in rows) else 1)
-EOF
-}
+recorded() { v4_recorded "$RESULTS" "$1" "$SCALE"; }
 
 DATA=(--data.world mix --data.rooms-fraction 0.75 --data.synthetic-train "${V4L_SCENES:-200}" --data.synthetic-seed 2000
       --data.synthetic-frames "${V4L_FRAMES:-120}" --data.synthetic-fps 10 --data.cache-frames 3000 --data.workers 1
@@ -101,20 +96,7 @@ if r['role'] == 'train')))" "$run/chunks.jsonl")
 }
 
 # evaluate LEG NETWORK WEIGHTS: score on the validation set and measure the reliance (as the ablation's arms)
-evaluate() {
-  local leg=$1 network=$2 w=$3 out="$ROOT/eval/$1"
-  mkdir -p "$out"
-  [ -f "$out/suite/study.md" ] || "$VM" evaluate-suite "$VAL_ROOT/val" --weights "$w" --network "$network" \
-    --dtype float32 --out "$out/suite"
-  for world in v3world allworld; do
-    for k in 0 1; do
-      local seed=$((1000100 + k)) json="$out/pose_scale-$world-seed$((1000100 + k)).json"
-      [ -d "$VAL_ROOT/val/$world/seed$seed" ] || continue
-      [ -f "$json" ] || "$PY" benchmarks/pose_scale.py "$VAL_ROOT/val/$world/seed$seed" --weights "$w" \
-        --network "$network" --threads 1 --json "$json"
-    done
-  done
-}
+evaluate() { v4_score "$ROOT/eval/$1" "$VAL_ROOT/val" "$2" "$3"; }
 
 record() {  # record LEG RECIPE
   recorded "$1" && return 0

@@ -5,44 +5,19 @@ replaced by a stand-in that writes what the script reads, so no training runs he
 from __future__ import annotations
 
 import json
-import os
-import stat
 import subprocess
 import sys
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
-
-FAKE_CLI = r"""#!/usr/bin/env bash
-# stand-in for the videomvs CLI: logs its command and writes the files the campaign script reads
-echo "$1" >> "$FAKE_LOG"
-cmd=$1; shift
-out=""; prev=""
-for a in "$@"; do [ "$prev" = "--out" ] && out=$a; prev=$a; done
-case "$cmd" in
-  train) mkdir -p "$out/checkpoints"; echo '{}' > "$out/config.json" ;;
-  export-weights) mkdir -p "$(dirname "$out")"; echo w > "$out" ;;
-  evaluate-suite) mkdir -p "$out/online-nmeas2"; echo study > "$out/study.md"
-    printf 'metric,v3world,allworld,all\nabs_rel,0.25,0.30,0.27\ndelta1,0.6,0.5,0.55\nrmse,1.0,1.2,1.1\n' \
-      > "$out/online-nmeas2/table1.csv" ;;
-  synth) ;;
-esac
-"""
+from _v4_fake import REPO, run_script
 
 
 def _run(tmp_path: Path, root: Path) -> list[str]:
-    fake = tmp_path / "fake-videomvs"
-    fake.write_text(FAKE_CLI)
-    fake.chmod(fake.stat().st_mode | stat.S_IEXEC)
-    log = tmp_path / "calls.log"
-    log.unlink(missing_ok=True)
-    env = {**os.environ, "VIDEOMVS": str(fake), "PYTHON": sys.executable, "FAKE_LOG": str(log),
-           "V4_ROOT": str(root), "V4_RESULTS": str(tmp_path / "results.jsonl"), "V4_ARMS": "pair-v3 pair-clutter",
+    env = {"V4_ROOT": str(root), "V4_RESULTS": str(tmp_path / "results.jsonl"), "V4_ARMS": "pair-v3 pair-clutter",
            "V4_VAL_SEEDS": "1", "V4_AMP": "off"}
-    proc = subprocess.run(["bash", str(REPO / "scripts" / "v4_campaign.sh"), "all"], cwd=REPO, env=env,
-                          capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 0, proc.stdout + proc.stderr
-    return log.read_text().split() if log.is_file() else []
+    rc, calls, output = run_script(tmp_path, "v4_campaign.sh", "all", env)
+    assert rc == 0, output
+    return [line.split()[0] for line in calls]
 
 
 def test_arms_are_recorded_and_not_run_again_in_a_new_session(tmp_path):

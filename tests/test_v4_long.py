@@ -5,50 +5,18 @@ the next leg; a killed leg resumes; a recorded leg is not run again in a new ses
 from __future__ import annotations
 
 import json
-import os
-import stat
-import subprocess
-import sys
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
-
-FAKE_CLI = r"""#!/usr/bin/env bash
-echo "$1 $*" >> "$FAKE_LOG"
-cmd=$1; shift
-out=""; prev=""; run=""; resume=0; steps=0
-for a in "$@"; do
-  [ "$prev" = "--out" ] && out=$a; [ "$prev" = "--run" ] && run=$a; [ "$prev" = "--steps" ] && steps=$a
-  [ "$a" = "--resume" ] && resume=1; prev=$a
-done
-case "$cmd" in
-  train) mkdir -p "$out/checkpoints"; echo '{}' > "$out/config.json"
-    if [ "$resume" = 0 ] && [ -n "${FAKE_DIE:-}" ]; then touch "$out/checkpoints/step_000000002.pt"; sleep 1; exit 137; fi
-    sleep 1; touch "$out/checkpoints/step_$(printf %09d "$steps").pt" ;;
-  prerender) [ -f "$run/config.json" ] || exit 3; trap 'exit 143' TERM; while true; do sleep 0.1; done ;;
-  export-weights) mkdir -p "$(dirname "$out")"; echo w > "$out" ;;
-  evaluate-suite) mkdir -p "$out/online-nmeas2"; echo study > "$out/study.md"
-    printf 'metric,v3world,allworld,all\nabs_rel,0.25,0.30,0.27\ndelta1,0.6,0.5,0.55\nrmse,1.0,1.2,1.1\n' \
-      > "$out/online-nmeas2/table1.csv" ;;
-  synth) ;;
-esac
-"""
+from _v4_fake import run_script
 
 
 def _run(tmp_path: Path, root: Path, *, what: str = "run", **env_extra: str) -> tuple[int, list[str]]:
-    fake = tmp_path / "fake-videomvs"
-    fake.write_text(FAKE_CLI)
-    fake.chmod(fake.stat().st_mode | stat.S_IEXEC)
-    log = tmp_path / "calls.log"
-    log.unlink(missing_ok=True)
-    env = {**os.environ, "VIDEOMVS": str(fake), "PYTHON": sys.executable, "FAKE_LOG": str(log),
-           "V4L_ROOT": str(root), "V4_ROOT": str(root / "ablation"), "V4L_RESULTS": str(tmp_path / "long.jsonl"),
+    env = {"V4L_ROOT": str(root), "V4_ROOT": str(root / "ablation"), "V4L_RESULTS": str(tmp_path / "long.jsonl"),
            "V4L_CARRY": str(tmp_path / "carry"), "V4L_TRAIN_CORE": "none", "V4L_RENDER_CORE": "none",
            "V4_VAL_SEEDS": "1", "V4_AMP": "off", **env_extra}
-    proc = subprocess.run(["bash", str(REPO / "scripts" / "v4_long.sh"), what], cwd=REPO, env=env,
-                          capture_output=True, text=True, timeout=120)
-    calls = log.read_text().splitlines() if log.is_file() else []
-    return proc.returncode, calls
+    rc, calls, output = run_script(tmp_path, "v4_long.sh", what, env)
+    assert rc in (0, 137), output
+    return rc, calls
 
 
 def test_a_leg_is_trained_with_prerender_recorded_carried_and_not_run_again(tmp_path):

@@ -1,0 +1,30 @@
+# Functions shared by scripts/v4_campaign.sh (the ablation) and scripts/v4_long.sh (the long runs); sourced, with
+# PY (the interpreter) and VM (the videomvs CLI) set.
+
+# v4_recorded RESULTS ARM SCALE: whether ARM has a line in the results file RESULTS for this step scale
+v4_recorded() {
+  [ -f "$1" ] && "$PY" - "$1" "$2" "$3" <<'PYEOF'
+import json, sys
+path, arm, scale = sys.argv[1], sys.argv[2], float(sys.argv[3])
+rows = [json.loads(line) for line in open(path, encoding="utf-8") if line.strip()]
+sys.exit(0 if any(r["arm"] == arm and float(r["steps_scale"]) == scale for r in rows) else 1)
+PYEOF
+}
+
+# v4_score OUT VAL NETWORK WEIGHTS: score WEIGHTS on the validation set VAL (evaluate-suite, float32, into
+# OUT/suite) and measure the cost-volume reliance on the first two seeds of each half (OUT/pose_scale-*.json);
+# what is already there is not redone
+v4_score() {
+  local out=$1 val=$2 network=$3 w=$4 world k seed json
+  mkdir -p "$out"
+  [ -f "$out/suite/study.md" ] || "$VM" evaluate-suite "$val" --weights "$w" --network "$network" --dtype float32 \
+    --out "$out/suite"
+  for world in v3world allworld; do
+    for k in 0 1; do
+      seed=$((1000100 + k)) json="$out/pose_scale-$world-seed$((1000100 + k)).json"
+      [ -d "$val/$world/seed$seed" ] || continue
+      [ -f "$json" ] || "$PY" benchmarks/pose_scale.py "$val/$world/seed$seed" --weights "$w" --network "$network" \
+        --threads 1 --json "$json"
+    done
+  done
+}
