@@ -76,7 +76,7 @@ COMMON=(--preset small --threads 1 --amp "${V4_AMP:-auto}" --arch.backbone effic
 # validation set: VAL_SEEDS held-out rooms scenes with the v3 world and the same seeds with every option on
 make_val() {
   mkdir -p "$ROOT/val"
-  local list="$ROOT/val/val.txt.tmp"
+  local list="$ROOT/val/val.txt.tmp.$$"  # per process: two streams may list the set at once
   : > "$list"
   for k in $(seq 0 $((VAL_SEEDS - 1))); do
     local seed=$((1000100 + k))

@@ -3,23 +3,23 @@
 #
 #   scripts/v4_long.sh [run|baseline|table]      (default: run; from the repository root)
 #
-# run       every leg of LEG_ORDER not recorded yet in $V4L_RESULTS: train (resumed when partial) on core
-#           $V4L_TRAIN_CORE while `videomvs prerender --run` renders the frames of its next batches on core
-#           $V4L_RENDER_CORE, then export, evaluate on the ablation's validation set (runs/v4/val) and record it.
+# run       every leg of LEG_ORDER not recorded yet in $V4L_RESULTS: render its frames into the frame cache
+#           (`videomvs prerender`, one process per core of $V4L_RENDER_CORES), train (resumed when partial) on
+#           core $V4L_TRAIN_CORE, then export, evaluate on the ablation's validation set (runs/v4/val), record.
 #           A recorded leg's fp16 weights are written to $V4L_CARRY/LEG.safetensors, the next leg's start.
 # baseline  evaluate the bundled v3 pair and fusion weights the same way (legs v3-pair, v3-fusion)
 # table     the recorded legs, their chunks and the CPU-hours so far
 #
 # Why legs. A session's machine is new and runs/ does not survive it, so the campaign is cut into legs that each
 # fit in one session; a leg is resumable with --resume inside its session (every chunk: the training command's
-# steps, wall and CPU time, and those of its prerender process, go to RUN/chunks.jsonl and into the record). A leg
+# steps, wall and CPU time, and those of its prerender processes, go to RUN/chunks.jsonl and into the record). A leg
 # starts from the previous leg's exported weights with a fresh optimiser and a warm-up (a new session may also
 # have another CPU, so bit-exact continuation across sessions is not possible anyway). Only carried weights that
 # beat the previous leg on the validation set are committed (TRAINING.md, rules).
 #
 # Environment: V4L_ROOT (runs/v4-long), V4L_RESULTS (benchmarks/results/v4_long.jsonl), V4L_CARRY (campaign/v4),
-# V4L_TRAIN_CORE (1; "none": not pinned), V4L_RENDER_CORE (0; "none": no prerender process), V4L_LEGS (only these legs), V4_ROOT (runs/v4:
-# where the validation set is), V4_AMP (auto), V4L_STEPS_SCALE (1; smoke test 0.01), V4L_SCENES (200),
+# V4L_TRAIN_CORE (1; "none": not pinned), V4L_RENDER_CORES ("0 1"; "none": no prerender), V4L_LEGS (only
+# these legs), V4_ROOT (runs/v4: where the validation set is), V4_AMP (auto), V4L_STEPS_SCALE (1; smoke test 0.01), V4L_SCENES (200),
 # V4L_FRAMES (120), VIDEOMVS, PYTHON.
 set -euo pipefail
 export OMP_NUM_THREADS=1 NUMBA_NUM_THREADS=1  # one thread per process: training, prerender and evaluation
@@ -29,7 +29,7 @@ VAL_ROOT=${V4_ROOT:-runs/v4}
 RESULTS=${V4L_RESULTS:-benchmarks/results/v4_long.jsonl}
 CARRY=${V4L_CARRY:-campaign/v4}
 TRAIN_CORE=${V4L_TRAIN_CORE:-1}
-RENDER_CORE=${V4L_RENDER_CORE:-0}
+RENDER_CORES=${V4L_RENDER_CORES:-0 1}
 SCALE=${V4L_STEPS_SCALE:-1}
 VM=${VIDEOMVS:-.venv/bin/videomvs}
 PY=${PYTHON:-.venv/bin/python}
@@ -60,11 +60,13 @@ recorded() { v4_recorded "$RESULTS" "$1" "$SCALE"; }
 
 DATA=(--data.world mix --data.rooms-fraction 0.75 --data.synthetic-train "${V4L_SCENES:-200}" --data.synthetic-seed 2000
       --data.synthetic-frames "${V4L_FRAMES:-120}" --data.synthetic-fps 10 --data.cache-frames 3000 --data.workers 1
-      --data.frame-cache "$ROOT/frames" --data.val-split "$VAL_ROOT/val/val.txt" --data.val-samples 48)
+      --data.frame-cache "$ROOT/frames" --data.live-scenes 16 --data.val-split "$VAL_ROOT/val/val.txt" --data.val-samples 48)
 COMMON=(--preset small --threads 1 --amp "${V4_AMP:-auto}" --arch.backbone efficientnet-lite0 --cost-loss-weight 1.0
         --preview-every 0 --no-progress --seed 0 --ckpt-every 50 --keep-checkpoints 2)
 
-# train_leg LEG: train (or resume) the leg with a prerender process following it
+# train_leg LEG: render the leg's frames into the frame cache (scene by scene, one process per core of
+# $RENDER_CORES), then train (or resume) on $TRAIN_CORE, reading them. Rendering whole scenes in order builds each
+# scene once; a run reading at random over 200 scenes would rebuild one (about 1 s, 0.1 GB) for nearly every frame.
 train_leg() {
   local leg=$1 run="$ROOT/$1" resume=() opts=()
   if [ -f "$run/.done" ]; then log "$leg: trained, skipped"; return 0; fi
@@ -72,22 +74,21 @@ train_leg() {
   else rm -rf "$run"; log "$leg: starting from ${LEG_INIT[$leg]}"; fi
   [ -n "$WORLD_OPTIONS" ] && opts=(--data.synthetic-options $WORLD_OPTIONS)
   [ -n "$DATA_EXTRA" ] && opts+=($DATA_EXTRA)
+  if [ "$RENDER_CORES" != none ]; then
+    local cores=($RENDER_CORES) pids=() k
+    log "$leg: rendering the frames on core(s) $RENDER_CORES"
+    for k in "${!cores[@]}"; do
+      $(on "${cores[$k]}") "$PY" benchmarks/v4_record.py --timed "$run" prerender -- "$VM" prerender "${DATA[@]}" \
+        "${opts[@]}" --part "$k" --parts "${#cores[@]}" --no-progress &
+      pids+=($!)
+    done
+    for k in "${pids[@]}"; do wait "$k" || { log "$leg: prerender failed"; return 1; }; done
+  fi
+  local rc=0
   # shellcheck disable=SC2046
   $(on "$TRAIN_CORE") "$PY" benchmarks/v4_record.py --timed "$run" train -- \
     "$VM" train "${LEG_NET[$leg]}" "${COMMON[@]}" --init-from "${LEG_INIT[$leg]}" "${DATA[@]}" "${opts[@]}" \
-    $(scaled ${LEG_ARGS[$leg]}) --out "$run" "${resume[@]}" &
-  local trainer=$! renderer=""
-  if [ "$RENDER_CORE" != none ]; then
-    while [ ! -f "$run/config.json" ] && kill -0 "$trainer" 2> /dev/null; do sleep 2; done
-    if [ -f "$run/config.json" ]; then
-      $(on "$RENDER_CORE") "$PY" benchmarks/v4_record.py --timed "$run" \
-        prerender -- "$VM" prerender --run "$run" --lead-steps 10 --no-progress &
-      renderer=$!
-    fi
-  fi
-  local rc=0
-  wait "$trainer" || rc=$?
-  if [ -n "$renderer" ]; then kill -TERM "$renderer" 2> /dev/null || true; wait "$renderer" 2> /dev/null || true; fi
+    $(scaled ${LEG_ARGS[$leg]}) --out "$run" "${resume[@]}" || rc=$?
   [ "$rc" = 0 ] || { log "$leg: training stopped with status $rc (resume: run this script again)"; return "$rc"; }
   local wall
   wall=$("$PY" -c "import json, sys; print(round(sum(r['wall_s'] for r in map(json.loads, open(sys.argv[1]))

@@ -2,7 +2,7 @@
 it logs each command line to $FAKE_LOG and writes the files the scripts read, so that no training runs.
 
 train writes config.json and a checkpoint at --steps (with FAKE_DIE set, a fresh run dies with status 137 after
-a checkpoint at step 2); prerender waits until it is stopped (SIGTERM: 143); evaluate-suite writes a table1.csv
+a checkpoint at step 2); prerender takes half a second (fails with FAKE_RENDER_FAIL set); evaluate-suite writes a table1.csv
 with abs-rel 0.25 / 0.30 on the v3world / allworld halves."""
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ case "$cmd" in
   train) mkdir -p "$out/checkpoints"; echo '{}' > "$out/config.json"
     if [ "$resume" = 0 ] && [ -n "${FAKE_DIE:-}" ]; then touch "$out/checkpoints/step_000000002.pt"; sleep 1; exit 137; fi
     [ "$steps" = 0 ] || { sleep 1; touch "$out/checkpoints/step_$(printf %09d "$steps").pt"; } ;;
-  prerender) [ -f "$run/config.json" ] || exit 3; trap 'exit 143' TERM; while true; do sleep 0.1; done ;;
+  prerender) [ -z "$run" ] || [ -f "$run/config.json" ] || exit 3; sleep 0.5; [ -z "${FAKE_RENDER_FAIL:-}" ] || exit 2 ;;
   export-weights) mkdir -p "$(dirname "$out")"; echo w > "$out" ;;
   evaluate-suite) mkdir -p "$out/online-nmeas2"; echo study > "$out/study.md"
     printf 'metric,v3world,allworld,all\nabs_rel,0.25,0.30,0.27\ndelta1,0.6,0.5,0.55\nrmse,1.0,1.2,1.1\n' \

@@ -41,7 +41,7 @@ def test_cached_frames_are_the_rendered_bytes(tmp_path: Path) -> None:
         assert np.array_equal(image, ref_image) and np.array_equal(depth, ref_depth)
     folders = list(tmp_path.iterdir())
     assert len(folders) == 1 and folders[0].name == scene_key(_config())
-    assert sorted(p.name for p in folders[0].iterdir()) == ["000000.npz", "000005.npz", "scene.json"]
+    assert sorted(p.name for p in folders[0].iterdir()) == ["000000.npz", "000005.npz", "cameras.npz", "scene.json"]
     assert cached.cached_on_disk(5) and not cached.cached_on_disk(1) and not plain.cached_on_disk(5)
 
 
@@ -95,8 +95,8 @@ def test_prerender_parts_fill_the_cache(tmp_path: Path, capsys) -> None:
     cache = tmp_path / "frames"
     assert cli_main(["prerender", *DATA, "--data.frame-cache", str(cache), "--part", "1", "--parts", "2",
                      "--no-progress"]) == 0
-    assert [p.name.split("-")[1] for p in cache.iterdir()] == ["seed1"]
-    assert len(list(next(cache.iterdir()).glob("*.npz"))) == 30
+    frames = {p.name.split("-")[1]: len(list(p.glob("0*.npz"))) for p in cache.iterdir()}
+    assert frames == {"seed0": 0, "seed1": 30}  # both scenes' cameras are cached, only part 1's frames
     assert cli_main(["prerender", *DATA, "--data.frame-cache", str(cache), "--no-progress"]) == 0
     assert "30 frames rendered, 30 already cached, 2 scenes" in capsys.readouterr().out
     assert cli_main(["prerender", *DATA]) == 2  # no --data.frame-cache
@@ -150,3 +150,28 @@ def test_prerender_run_errors(tmp_path: Path, capsys) -> None:
                      *DATA]) == 0
     assert cli_main(["prerender", "--run", str(run)]) == 2
     assert "no --data.frame-cache" in capsys.readouterr().err
+
+
+def test_scenes_are_built_only_to_render_and_at_most_max_live_scenes(tmp_path: Path, monkeypatch) -> None:
+    monkeypatch.setattr(SyntheticSource, "max_live_scenes", 1)
+    monkeypatch.setattr(SyntheticSource, "_live", type(SyntheticSource._live)())
+    a = SyntheticSource(_config(seed=3), cache_frames=0, frame_cache=tmp_path)
+    b = SyntheticSource(_config(seed=4), cache_frames=0, frame_cache=tmp_path)
+    assert a._scene is None and b._scene is None and len(a) == 8 and a.K_33.shape == (3, 3)
+    first = a.frame(2)
+    assert a._scene is not None
+    b.frame(2)
+    assert a._scene is None and b._scene is not None  # the older scene was dropped
+    again = SyntheticSource(_config(seed=3), cache_frames=0)._render(2)  # a rebuilt scene renders the same bytes
+    assert np.array_equal(again[0], first[0]) and np.array_equal(again[1], first[1])
+
+    # the cameras are cached with the frames: a new source of a cached scene builds no scene at all
+    import videomvs.synthetic as synthetic
+
+    def no_scene(config):
+        raise AssertionError("a scene was built")
+
+    monkeypatch.setattr(synthetic, "SyntheticScene", no_scene)
+    cached = SyntheticSource(_config(seed=3), cache_frames=0, frame_cache=tmp_path)
+    assert np.array_equal(cached.world_T_cam, a.world_T_cam) and np.array_equal(cached.K_33, a.K_33)
+    assert np.array_equal(cached.frame(2)[1], first[1])

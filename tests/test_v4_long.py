@@ -1,6 +1,7 @@
-"""scripts/v4_long.sh (the v4 campaign's long legs): a leg trains with a prerender process following it, is
-exported, evaluated, recorded with its chunks (steps, wall and CPU time per process) and carried as fp16 weights for
-the next leg; a killed leg resumes; a recorded leg is not run again in a new session. The CLI is a stand-in."""
+"""scripts/v4_long.sh (the v4 campaign's long legs): a leg renders its frames into the frame cache (one prerender
+process per core), then trains, is exported, evaluated, recorded with its chunks (steps, wall and CPU time per
+process) and carried as fp16 weights for the next leg; a failed prerender stops it before training; a killed leg
+resumes; a recorded leg is not run again in a new session. The CLI is a stand-in."""
 
 from __future__ import annotations
 
@@ -12,31 +13,42 @@ from _v4_fake import run_script
 
 def _run(tmp_path: Path, root: Path, *, what: str = "run", **env_extra: str) -> tuple[int, list[str]]:
     env = {"V4L_ROOT": str(root), "V4_ROOT": str(root / "ablation"), "V4L_RESULTS": str(tmp_path / "long.jsonl"),
-           "V4L_CARRY": str(tmp_path / "carry"), "V4L_TRAIN_CORE": "none", "V4L_RENDER_CORE": "none",
+           "V4L_CARRY": str(tmp_path / "carry"), "V4L_TRAIN_CORE": "none", "V4L_RENDER_CORES": "none",
            "V4_VAL_SEEDS": "1", "V4_AMP": "off", **env_extra}
     rc, calls, output = run_script(tmp_path, "v4_long.sh", what, env)
-    assert rc in (0, 137), output
+    assert rc in (0, 1, 137), output
     return rc, calls
 
 
-def test_a_leg_is_trained_with_prerender_recorded_carried_and_not_run_again(tmp_path):
-    rc, calls = _run(tmp_path, tmp_path / "s1", V4L_RENDER_CORE="0")
+def test_a_leg_renders_its_frames_then_trains_is_recorded_carried_and_not_run_again(tmp_path):
+    rc, calls = _run(tmp_path, tmp_path / "s1", V4L_RENDER_CORES="0 0")
     assert rc == 0
     names = [c.split()[0] for c in calls]
-    assert names.count("train") == 1 and names.count("prerender") == 1 and names.count("evaluate-suite") == 1
+    assert names.count("train") == 1 and names.count("prerender") == 2 and names.count("evaluate-suite") == 1
+    assert names.index("train") > max(i for i, n in enumerate(names) if n == "prerender")  # frames first
+    renders = [c for c in calls if c.startswith("prerender")]
+    assert all("--data.synthetic-train 200" in c and "--data.frame-cache" in c for c in renders)
+    assert {c.split("--part ")[1].split()[0] for c in renders} == {"0", "1"}
     train = next(c for c in calls if c.startswith("train"))
     assert "--init-from src/videomvs/weights/pairnet.safetensors" in train and "--steps 3000" in train
-    assert "--data.frame-cache" in train and "--data.synthetic-train 200" in train
+    assert "--data.frame-cache" in train and "--data.live-scenes 16" in train
     row = json.loads((tmp_path / "long.jsonl").read_text())
     assert row["arm"] == "pair-1" and row["metrics"]["v3world"]["abs_rel"] == 0.25
-    roles = {c["role"]: c for c in row["chunks"]}
-    assert set(roles) == {"train", "prerender"}
-    assert roles["train"]["start_step"] == 0 and roles["train"]["end_step"] == 3000 and roles["train"]["rc"] == 0
-    assert roles["prerender"]["rc"] == 143 and roles["train"]["wall_s"] >= 1.0  # stopped when training ended
+    roles = [c["role"] for c in row["chunks"]]
+    assert sorted(roles) == ["prerender", "prerender", "train"]
+    train_chunk = next(c for c in row["chunks"] if c["role"] == "train")
+    assert (train_chunk["start_step"], train_chunk["end_step"], train_chunk["rc"]) == (0, 3000, 0)
+    assert train_chunk["wall_s"] >= 1.0
     assert (tmp_path / "carry" / "pair-1.safetensors").is_file()
     assert any("--fp16" in c for c in calls if c.startswith("export-weights"))
     rc, calls = _run(tmp_path, tmp_path / "s2")  # a new session: the run folders are gone, the record is kept
     assert rc == 0 and not any(c.startswith("train") for c in calls)
+
+
+def test_a_failed_prerender_stops_the_leg_before_training(tmp_path):
+    rc, calls = _run(tmp_path, tmp_path / "s1", V4L_RENDER_CORES="0", FAKE_RENDER_FAIL="1")
+    assert rc != 0 and not any(c.startswith("train") for c in calls)
+    assert not (tmp_path / "long.jsonl").exists()
 
 
 def test_a_killed_leg_stops_the_chain_and_resumes(tmp_path):

@@ -38,6 +38,9 @@ class PrerenderConfig:
     run: Path | None = None
     """A training run folder to follow: render the frames of its next batches, in its data order (its
     config.json names the scenes, the seed and the frame cache)."""
+    live_scenes: int = 16
+    """With --run: scene objects kept alive in this process (the run's batches jump between scenes; each is about
+    0.1 GB). Without --run scenes are rendered one after the other and only one is alive."""
     lead_steps: int = 10
     """With --run: start this many steps ahead of the run's last logged step (and jump there again when the run
     catches up)."""
@@ -60,8 +63,8 @@ def run(cfg: PrerenderConfig) -> int:
         raise ConfigError("prerender needs synthetic scenes: --data.synthetic-train N and/or --data.synthetic-val N")
     if not 0 <= cfg.part < cfg.parts:
         raise ConfigError(f"need 0 <= --part < --parts, got --part {cfg.part} --parts {cfg.parts}")
-    sources = _sources(d, d.synthetic_train, d.synthetic_seed) + _sources(d, d.synthetic_val,
-                                                                          d.synthetic_seed + 1_000_000)
+    sources = (_sources(d, d.synthetic_train, d.synthetic_seed, live_scenes=1)
+               + _sources(d, d.synthetic_val, d.synthetic_seed + 1_000_000, live_scenes=1))
     mine = [s for k, s in enumerate(sources) if k % cfg.parts == cfg.part]
     frames = [(s, i) for s in mine for i in range(len(s))]
     rendered, seconds = _render(frames, cfg.progress)
@@ -70,12 +73,13 @@ def run(cfg: PrerenderConfig) -> int:
     return 0
 
 
-def _sources(d: DataConfig, count: int, seed: int) -> list:
+def _sources(d: DataConfig, count: int, seed: int, *, live_scenes: int) -> list:
     from videomvs.train.data import SyntheticSource, build_sources, source_options
 
     if count == 0:
         return []
-    sources = build_sources(None, None, count, seed, **(source_options(d) | {"cache_frames": 0}))
+    options = source_options(d) | {"cache_frames": 0, "live_scenes": live_scenes}
+    sources = build_sources(None, None, count, seed, **options)
     return [s for s in sources if isinstance(s, SyntheticSource)]
 
 
@@ -128,7 +132,7 @@ def _follow(cfg: PrerenderConfig) -> int:
         raise ConfigError(f"{cfg.run}: the run has no --data.frame-cache, so it would not read prerendered frames")
     if d.train_split is not None:
         raise ConfigError(f"{cfg.run}: --run follows runs on synthetic scenes only (this one has a train split)")
-    sources = _sources(d, d.synthetic_train, d.synthetic_seed)
+    sources = _sources(d, d.synthetic_train, d.synthetic_seed, live_scenes=cfg.live_scenes)
     length = 2 if train_cfg.network == "pair" else d.subsequence_length
     samples = crawl_samples(sources, length, **crawl_options(d))
     sampler = StreamBatchSampler(len(samples), train_cfg.batch_size, seed=train_cfg.seed)

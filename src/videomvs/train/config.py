@@ -89,6 +89,10 @@ class DataConfig:
     """Folder of rendered synthetic frames on disk, shared by runs, resumes and data workers: a frame is rendered
     once, written there and read back afterwards (same bytes, so training is unchanged). Keyed by each scene's
     configuration and the renderer's source, so stale frames are never read (videomvs.train.frame_cache)."""
+    live_scenes: int = 0
+    """Synthetic scene objects (meshes, textures: about 0.1 GB for a rooms scene) kept alive per process; the
+    least recently used are rebuilt when needed again (0: keep all). Frames are unchanged; with a frame cache that
+    holds the frames, a small value bounds the memory of runs over hundreds of scenes."""
     image_size: Optional[str] = None
     """Network input WIDTHxHEIGHT (multiples of 32); default the preset's training size (paper: 256x256)."""
     crop: bool = True
@@ -142,8 +146,9 @@ class DataConfig:
             value = getattr(self, name)
             if value is not None and not 0 < value[0] <= value[1]:
                 raise ConfigError(f"--data.{name.replace('_', '-')} must be 0 < LOW <= HIGH, got {value}")
-        if self.workers < 0 or self.val_samples < 0 or self.cache_frames < 0:
-            raise ConfigError("--data.workers, --data.val-samples and --data.cache-frames must be >= 0")
+        if self.workers < 0 or self.val_samples < 0 or self.cache_frames < 0 or self.live_scenes < 0:
+            raise ConfigError("--data.workers, --data.val-samples, --data.cache-frames and --data.live-scenes must "
+                              "be >= 0")
         if not self.synthetic_fps > 0:
             raise ConfigError(f"--data.synthetic-fps must be positive, got {self.synthetic_fps}")
         if self.synthetic_frames < 2:
@@ -371,7 +376,7 @@ RESUME_MUTABLE: frozenset[str] = frozenset(
         "resume", "steps", "cell_decoder_steps", "fpn_encoder_steps", "everything_steps", "cell_finetune_steps",
         "log_every", "preview_every", "val_every", "ckpt_every", "keep_checkpoints", "stop_after", "verify_replicas",
         "threads", "progress", "tensorboard", "data.workers", "data.val_samples",
-        "data.frame_cache", "data.cache_frames",
+        "data.frame_cache", "data.cache_frames", "data.live_scenes",
     }
 )
 """Options that ``--resume`` may change (limits, intervals, resources); any other difference is an error.

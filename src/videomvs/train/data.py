@@ -35,7 +35,7 @@ import os
 from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator, Protocol, Sequence
+from typing import ClassVar, Iterator, Protocol, Sequence
 
 import numpy as np
 import torch
@@ -125,8 +125,12 @@ class SceneFolderSource:
 class SyntheticSource:
     """A synthetic scene (``videomvs.synthetic``) rendered on demand; frames are cached (LRU, ``cache_frames``).
 
-    The scene object is rebuilt lazily in each process (it is not pickled to data workers); its poses and
-    intrinsics are computed once, here.
+    Only the poses and intrinsics are kept after construction: the scene object (meshes, textures: about 0.1 GB for
+    a rooms scene) is built again, in each process, when a frame is first rendered there, so a process that only
+    samples (the trainer's main process with data workers) holds none. At most :attr:`max_live_scenes` scene
+    objects stay alive per process (least recently used are dropped; 0: no limit); rendering is a pure function of
+    the configuration, so rebuilding changes no frame. With an on-disk frame cache the poses and intrinsics are
+    stored there too, so a scene whose frames are all cached is never built.
 
     Args:
         config: a :class:`videomvs.synthetic.SyntheticConfig`.
@@ -135,23 +139,33 @@ class SyntheticSource:
             and written after it (None: none).
     """
 
+    max_live_scenes: ClassVar[int] = 0
+    """Scene objects kept alive per process (``--data.live-scenes``; 0: all)."""
+    _live: ClassVar[OrderedDict[int, "SyntheticSource"]] = OrderedDict()
+
     def __init__(self, config, *, cache_frames: int = 2048,
                  frame_cache: str | os.PathLike | None = None) -> None:  # config: SyntheticConfig
-        from videomvs.synthetic import SyntheticScene
-
         self.config = config
-        self._scene = SyntheticScene(config)
+        self._scene = None
         self.name = f"synthetic(seed={config.seed})"
-        self.world_T_cam = np.asarray(self._scene.world_T_cam, dtype=np.float64)
-        self.K_33 = np.asarray(self._scene.K_33, dtype=np.float64)
-        self.image_size = (int(config.width), int(config.height))
-        self.cache_frames = int(cache_frames)
-        self._cache: OrderedDict[int, tuple[np.ndarray, np.ndarray]] = OrderedDict()
         self._disk = None
         if frame_cache is not None:
             from videomvs.train.frame_cache import FrameCache
 
             self._disk = FrameCache(frame_cache, config)
+        cameras = self._disk.load_cameras() if self._disk is not None else None
+        if cameras is None:
+            from videomvs.synthetic import SyntheticScene
+
+            scene = SyntheticScene(config)
+            cameras = (np.asarray(scene.world_T_cam, dtype=np.float64), np.asarray(scene.K_33, dtype=np.float64))
+            del scene
+            if self._disk is not None:
+                self._disk.store_cameras(*cameras)
+        self.world_T_cam, self.K_33 = cameras
+        self.image_size = (int(config.width), int(config.height))
+        self.cache_frames = int(cache_frames)
+        self._cache: OrderedDict[int, tuple[np.ndarray, np.ndarray]] = OrderedDict()
 
     def __len__(self) -> int:
         return len(self.world_T_cam)
@@ -187,6 +201,12 @@ class SyntheticSource:
             from videomvs.synthetic import SyntheticScene
 
             self._scene = SyntheticScene(self.config)
+        live = SyntheticSource._live
+        live[id(self)] = self
+        live.move_to_end(id(self))
+        while SyntheticSource.max_live_scenes > 0 and len(live) > SyntheticSource.max_live_scenes:
+            _, oldest = live.popitem(last=False)
+            oldest._scene = None
         image, depth = self._scene.render(i)
         return np.ascontiguousarray(image), np.ascontiguousarray(depth, dtype=np.float32)
 
@@ -702,6 +722,7 @@ def build_sources(
     synthetic_options: Sequence[str] = (),
     cache_frames: int = 2048,
     frame_cache: str | os.PathLike | None = None,
+    live_scenes: int = 0,
     max_scenes: int | None = None,
     progress: bool = False,
 ) -> list[FrameSource]:
@@ -710,7 +731,8 @@ def build_sources(
     ``synthetic_world`` is "procedural", "rooms" or "mix"; with "mix", scene ``i`` comes from the rooms world when
     ``floor((i + 1)·rooms_fraction) > floor(i·rooms_fraction)``, so the two worlds interleave evenly at that ratio.
     ``synthetic_options`` names world options (:meth:`videomvs.synthetic.SyntheticConfig.with_options`);
-    ``frame_cache`` is an on-disk folder of rendered frames (:mod:`videomvs.train.frame_cache`).
+    ``frame_cache`` is an on-disk folder of rendered frames (:mod:`videomvs.train.frame_cache`); ``live_scenes``
+    sets :attr:`SyntheticSource.max_live_scenes` for this process (and the data workers it forks).
     """
     from videomvs.log import progress as progress_bar
 
@@ -724,6 +746,7 @@ def build_sources(
     if n_synthetic:
         from videomvs.synthetic import SyntheticConfig
 
+        SyntheticSource.max_live_scenes = int(live_scenes)
         count = n_synthetic if max_scenes is None else min(n_synthetic, max_scenes)
         from videomvs.synthetic.world_registry import get_world
 
@@ -750,7 +773,8 @@ def source_options(d, progress: bool = False) -> dict:  # d: videomvs.train.conf
                 synthetic_size=parse_size(d.synthetic_size, "--data.synthetic-size", multiple=1),
                 synthetic_objects=d.synthetic_objects, synthetic_texture_size=d.synthetic_texture_size,
                 synthetic_fps=d.synthetic_fps, synthetic_world=d.world, rooms_fraction=d.rooms_fraction,
-                cache_frames=d.cache_frames, frame_cache=d.frame_cache, synthetic_options=tuple(d.synthetic_options),
+                cache_frames=d.cache_frames, frame_cache=d.frame_cache, live_scenes=d.live_scenes,
+                synthetic_options=tuple(d.synthetic_options),
                 max_scenes=d.max_scenes, progress=progress)
 
 

@@ -6,7 +6,7 @@ the fusion stage after the pair stage and a second run over the same scenes all 
 With a frame cache each frame is rendered once and then read back from ``DIR``.
 
 Layout: ``DIR/<world>-seed<seed>-<key>/`` holds ``scene.json`` (the scene's :class:`SyntheticConfig` and the
-fingerprint, for people) and one ``NNNNNN.npz`` per frame (``image`` (H, W, 3) uint8 RGB, ``depth`` (H, W) float32
+fingerprint, for people), ``cameras.npz`` (its poses and intrinsics) and one ``NNNNNN.npz`` per frame (``image`` (H, W, 3) uint8 RGB, ``depth`` (H, W) float32
 metres, compressed). ``key`` hashes the whole configuration and the renderer's fingerprint (the source code of
 ``videomvs.synthetic`` and the package version), so a changed world or renderer never reads stale frames; the
 Debian asset packages are fixed by the distribution and not hashed. Files are written atomically; a file that
@@ -82,12 +82,35 @@ class FrameCache:
             return None
         return np.ascontiguousarray(image), np.ascontiguousarray(depth)
 
-    def store(self, i: int, image: np.ndarray, depth: np.ndarray) -> None:
-        """Write frame ``i`` atomically (and the scene's ``scene.json`` on the first write)."""
+    def load_cameras(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """The scene's (N, 4, 4) world_T_cam and (3, 3) K (float64), or None when they are not cached."""
+        try:
+            with np.load(self.folder / "cameras.npz", allow_pickle=False) as data:
+                world_T_cam, K_33 = data["world_T_cam"], data["K_33"]
+        except (FileNotFoundError, KeyError, ValueError, OSError, EOFError, zipfile.BadZipFile):
+            return None
+        n = int(self.config.n_frames)
+        if world_T_cam.shape != (n, 4, 4) or K_33.shape != (3, 3) or world_T_cam.dtype != np.float64:
+            return None
+        return world_T_cam, K_33.astype(np.float64)
+
+    def store_cameras(self, world_T_cam: np.ndarray, K_33: np.ndarray) -> None:
+        """Write the scene's poses and intrinsics atomically (``cameras.npz``)."""
+        self._write_meta()
+        buffer = io.BytesIO()
+        np.savez(buffer, world_T_cam=np.asarray(world_T_cam, np.float64), K_33=np.asarray(K_33, np.float64))
+        with atomic_path(self.folder / "cameras.npz") as tmp:
+            tmp.write_bytes(buffer.getvalue())
+
+    def _write_meta(self) -> None:
         if not (self.folder / "scene.json").is_file():
             meta = {"format": FORMAT, "renderer": renderer_fingerprint(),
                     "config": dataclasses.asdict(self.config)}
             write_text_atomic(self.folder / "scene.json", json.dumps(meta, indent=1, default=str) + "\n")
+
+    def store(self, i: int, image: np.ndarray, depth: np.ndarray) -> None:
+        """Write frame ``i`` atomically (and the scene's ``scene.json`` on the first write)."""
+        self._write_meta()
         buffer = io.BytesIO()
         np.savez_compressed(buffer, image=np.ascontiguousarray(image, dtype=np.uint8),
                             depth=np.ascontiguousarray(depth, dtype=np.float32))
