@@ -50,11 +50,15 @@ declare -A PAIR_ARMS=(
 # pair arms with other training options (the v3 world): name -> extra `videomvs train pair` arguments.
 # pair-scale was added on 2026-12-24, before its run, for the reliance (issue 26, item 2): geometric scale
 # augmentation over 0.5-2.0 for every sample instead of 0.666-1.5 / 0.8-1.25 (TRAINING.md, rule 1 applies).
+# pair-camera-scale (added on 2026-12-24 after pair-camera and pair-scale were kept, before it ran) tests the two
+# kept changes together, which pair-all cannot (it has no scale augmentation): TRAINING.md, rule 2b.
 declare -A PAIR_EXTRA=(
   [pair-scale]="--data.scale-range 0.5 2.0 --data.scale-range-narrow None"
+  [pair-camera-scale]="--data.scale-range 0.5 2.0 --data.scale-range-narrow None"
 )
 PAIR_ARMS[pair-scale]=""
-PAIR_ORDER="pair-v3 pair-clutter pair-surfaces pair-camera pair-light pair-all pair-scale"
+PAIR_ARMS[pair-camera-scale]="handheld wide_fov sensor rolling_shutter"
+PAIR_ORDER="pair-v3 pair-clutter pair-surfaces pair-camera pair-light pair-all pair-scale pair-camera-scale"
 # fusion arms (from pair-v3's best checkpoint, v3 world): stage steps cell_decoder fpn_encoder everything cell_finetune
 declare -A FUSION_ARMS=(
   [fusion-v3-stages]="21 21 206 52"     # v3's proportions (60/60/600/150 of 870) at 300 steps
@@ -182,7 +186,7 @@ record() {
   [ -f "$ROOT/eval/$arm/suite/study.md" ] || { log "$arm: not evaluated, not recorded"; return 0; }
   mkdir -p "$(dirname "$RESULTS")"
   local recipe="${PAIR_ARMS[$arm]-${FUSION_ARMS[$arm]-}}"
-  [ -n "${PAIR_EXTRA[$arm]-}" ] && recipe="${PAIR_EXTRA[$arm]}"
+  [ -n "${PAIR_EXTRA[$arm]-}" ] && recipe="${recipe:+$recipe; }${PAIR_EXTRA[$arm]}"
   "$PY" benchmarks/v4_record.py "$ROOT" "$arm" "$SCALE" "$recipe" >> "$RESULTS"
   log "$arm: recorded in $RESULTS"
 }
