@@ -4,8 +4,8 @@
 #   scripts/v4_long.sh [run|baseline|table]      (default: run; from the repository root)
 #
 # run       every leg of LEG_ORDER not recorded yet in $V4L_RESULTS: render its frames into the frame cache
-#           (`videomvs prerender`, one process per core of $V4L_RENDER_CORES), train (resumed when partial) on
-#           core $V4L_TRAIN_CORE, then export, evaluate on the ablation's validation set (runs/v4/val), record.
+#           (`videomvs prerender`, one process per core of $V4L_RENDER_CORES), train (resumed when partial) with
+#           $V4L_RANKS processes on cores $V4L_TRAIN_CORES, then export, evaluate on the ablation's validation set (runs/v4/val), record.
 #           A recorded leg's fp16 weights are written to $V4L_CARRY/LEG.safetensors, the next leg's start.
 # baseline  evaluate the bundled v3 pair and fusion weights the same way (legs v3-pair, v3-fusion)
 # table     the recorded legs, their chunks and the CPU-hours so far
@@ -18,8 +18,8 @@
 # beat the previous leg on the validation set are committed (TRAINING.md, rules).
 #
 # Environment: V4L_ROOT (runs/v4-long), V4L_RESULTS (benchmarks/results/v4_long.jsonl), V4L_CARRY (campaign/v4),
-# V4L_TRAIN_CORE (1; "none": not pinned), V4L_RENDER_CORES ("0 1"; "none": no prerender), V4L_LEGS (only
-# these legs), V4_ROOT (runs/v4: where the validation set is), V4_AMP (auto), V4L_STEPS_SCALE (1; smoke test 0.01), V4L_SCENES (200),
+# V4L_TRAIN_CORES (taskset list, "0,1"; "none": not pinned), V4L_RANKS (2: torchrun processes, one thread each,
+# sharing the global batch), V4L_RENDER_CORES ("0 1"; "none": no prerender), V4L_LEGS (only these legs), V4_ROOT (runs/v4: where the validation set is), V4_AMP (auto), V4L_STEPS_SCALE (1; smoke test 0.01), V4L_SCENES (200),
 # V4L_FRAMES (120), VIDEOMVS, PYTHON.
 set -euo pipefail
 export OMP_NUM_THREADS=1 NUMBA_NUM_THREADS=1  # one thread per process: training, prerender and evaluation
@@ -28,7 +28,8 @@ ROOT=${V4L_ROOT:-runs/v4-long}
 VAL_ROOT=${V4_ROOT:-runs/v4}
 RESULTS=${V4L_RESULTS:-benchmarks/results/v4_long.jsonl}
 CARRY=${V4L_CARRY:-campaign/v4}
-TRAIN_CORE=${V4L_TRAIN_CORE:-1}
+TRAIN_CORES=${V4L_TRAIN_CORES:-0,1}
+RANKS=${V4L_RANKS:-2}
 RENDER_CORES=${V4L_RENDER_CORES:-0 1}
 SCALE=${V4L_STEPS_SCALE:-1}
 VM=${VIDEOMVS:-.venv/bin/videomvs}
@@ -43,8 +44,9 @@ DATA_EXTRA=""
 # legs: name -> network, initial weights, training arguments (steps are multiplied by V4L_STEPS_SCALE)
 declare -A LEG_NET=( [pair-1]=pair )
 declare -A LEG_INIT=( [pair-1]=src/videomvs/weights/pairnet.safetensors )
+declare -A LEG_BATCH=( [pair-1]=8 )  # the global batch; each of the $RANKS processes takes an equal share
 declare -A LEG_ARGS=(
-  [pair-1]="--batch-size 8 --freeze-backbone-steps 0 --lr 2e-4 --lr-schedule cosine --warmup-steps @50 --steps @3000 --val-every @250 --bn-recalibration-batches 10"
+  [pair-1]="--freeze-backbone-steps 0 --lr 2e-4 --lr-schedule cosine --warmup-steps @50 --steps @4000 --val-every @250 --bn-recalibration-batches 10"
 )
 LEG_ORDER="pair-1"
 
@@ -65,7 +67,7 @@ COMMON=(--preset small --threads 1 --amp "${V4_AMP:-auto}" --arch.backbone effic
         --preview-every 0 --no-progress --seed 0 --ckpt-every 50 --keep-checkpoints 2)
 
 # train_leg LEG: render the leg's frames into the frame cache (scene by scene, one process per core of
-# $RENDER_CORES), then train (or resume) on $TRAIN_CORE, reading them. Rendering whole scenes in order builds each
+# $RENDER_CORES), then train (or resume) on $TRAIN_CORES with $RANKS processes (torchrun), reading them. Rendering whole scenes in order builds each
 # scene once; a run reading at random over 200 scenes would rebuild one (about 1 s, 0.1 GB) for nearly every frame.
 train_leg() {
   local leg=$1 run="$ROOT/$1" resume=() opts=()
@@ -84,11 +86,13 @@ train_leg() {
     done
     for k in "${pids[@]}"; do wait "$k" || { log "$leg: prerender failed"; return 1; }; done
   fi
-  local rc=0
+  local rc=0 launch=("$VM")
+  [ $((LEG_BATCH[$leg] % RANKS)) = 0 ] || { log "$leg: batch ${LEG_BATCH[$leg]} is not a multiple of $RANKS"; return 2; }
+  [ "$RANKS" = 1 ] || launch=("$PY" -m torch.distributed.run --standalone --nproc_per_node "$RANKS" "$VM")
   # shellcheck disable=SC2046
-  $(on "$TRAIN_CORE") "$PY" benchmarks/v4_record.py --timed "$run" train -- \
-    "$VM" train "${LEG_NET[$leg]}" "${COMMON[@]}" --init-from "${LEG_INIT[$leg]}" "${DATA[@]}" "${opts[@]}" \
-    $(scaled ${LEG_ARGS[$leg]}) --out "$run" "${resume[@]}" || rc=$?
+  $(on "$TRAIN_CORES") "$PY" benchmarks/v4_record.py --timed "$run" train -- \
+    "${launch[@]}" train "${LEG_NET[$leg]}" "${COMMON[@]}" --init-from "${LEG_INIT[$leg]}" "${DATA[@]}" "${opts[@]}" \
+    --batch-size $((LEG_BATCH[$leg] / RANKS)) $(scaled ${LEG_ARGS[$leg]}) --out "$run" "${resume[@]}" || rc=$?
   [ "$rc" = 0 ] || { log "$leg: training stopped with status $rc (resume: run this script again)"; return "$rc"; }
   local wall
   wall=$("$PY" -c "import json, sys; print(round(sum(r['wall_s'] for r in map(json.loads, open(sys.argv[1]))

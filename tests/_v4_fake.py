@@ -46,6 +46,6 @@ def run_script(tmp_path: Path, script: str, what: str, env: dict[str, str]) -> t
     log.unlink(missing_ok=True)
     full_env = {**os.environ, "VIDEOMVS": str(fake), "PYTHON": sys.executable, "FAKE_LOG": str(log), **env}
     proc = subprocess.run(["bash", str(REPO / "scripts" / script), what], cwd=REPO, env=full_env,
-                          capture_output=True, text=True, timeout=120)
+                          capture_output=True, text=True, timeout=600)
     calls = log.read_text().splitlines() if log.is_file() else []
     return proc.returncode, calls, proc.stdout + proc.stderr

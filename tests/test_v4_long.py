@@ -13,10 +13,10 @@ from _v4_fake import run_script
 
 def _run(tmp_path: Path, root: Path, *, what: str = "run", **env_extra: str) -> tuple[int, list[str]]:
     env = {"V4L_ROOT": str(root), "V4_ROOT": str(root / "ablation"), "V4L_RESULTS": str(tmp_path / "long.jsonl"),
-           "V4L_CARRY": str(tmp_path / "carry"), "V4L_TRAIN_CORE": "none", "V4L_RENDER_CORES": "none",
+           "V4L_CARRY": str(tmp_path / "carry"), "V4L_TRAIN_CORES": "none", "V4L_RANKS": "1", "V4L_RENDER_CORES": "none",
            "V4_VAL_SEEDS": "1", "V4_AMP": "off", **env_extra}
     rc, calls, output = run_script(tmp_path, "v4_long.sh", what, env)
-    assert rc in (0, 1, 137), output
+    assert rc in (0, 1, 2, 137), output
     return rc, calls
 
 
@@ -30,14 +30,14 @@ def test_a_leg_renders_its_frames_then_trains_is_recorded_carried_and_not_run_ag
     assert all("--data.synthetic-train 200" in c and "--data.frame-cache" in c for c in renders)
     assert {c.split("--part ")[1].split()[0] for c in renders} == {"0", "1"}
     train = next(c for c in calls if c.startswith("train"))
-    assert "--init-from src/videomvs/weights/pairnet.safetensors" in train and "--steps 3000" in train
+    assert "--init-from src/videomvs/weights/pairnet.safetensors" in train and "--steps 4000" in train and "--batch-size 8" in train
     assert "--data.frame-cache" in train and "--data.live-scenes 16" in train
     row = json.loads((tmp_path / "long.jsonl").read_text())
     assert row["arm"] == "pair-1" and row["metrics"]["v3world"]["abs_rel"] == 0.25
     roles = [c["role"] for c in row["chunks"]]
     assert sorted(roles) == ["prerender", "prerender", "train"]
     train_chunk = next(c for c in row["chunks"] if c["role"] == "train")
-    assert (train_chunk["start_step"], train_chunk["end_step"], train_chunk["rc"]) == (0, 3000, 0)
+    assert (train_chunk["start_step"], train_chunk["end_step"], train_chunk["rc"]) == (0, 4000, 0)
     assert train_chunk["wall_s"] >= 1.0
     assert (tmp_path / "carry" / "pair-1.safetensors").is_file()
     assert any("--fp16" in c for c in calls if c.startswith("export-weights"))
@@ -58,9 +58,9 @@ def test_a_killed_leg_stops_the_chain_and_resumes(tmp_path):
     rc, calls = _run(tmp_path, tmp_path / "s1", V4L_STEPS_SCALE="0.01")
     assert rc == 0
     train = next(c for c in calls if c.startswith("train"))
-    assert "--resume" in train and "--steps 30" in train and "--warmup-steps 1" in train
+    assert "--resume" in train and "--steps 40" in train and "--warmup-steps 1" in train
     chunks = json.loads((tmp_path / "long.jsonl").read_text())["chunks"]
-    assert [(c["start_step"], c["end_step"], c["rc"]) for c in chunks] == [(0, 2, 137), (2, 30, 0)]
+    assert [(c["start_step"], c["end_step"], c["rc"]) for c in chunks] == [(0, 2, 137), (2, 40, 0)]
 
 
 def test_baseline_records_the_bundled_weights(tmp_path):
@@ -70,3 +70,8 @@ def test_baseline_records_the_bundled_weights(tmp_path):
     assert len(suites) == 2 and "pairnet.safetensors" in suites[0] and "fusionnet.safetensors" in suites[1]
     rows = [json.loads(line) for line in (tmp_path / "long.jsonl").read_text().splitlines()]
     assert [r["arm"] for r in rows] == ["v3-pair", "v3-fusion"]
+
+
+def test_the_global_batch_must_split_evenly_between_the_processes(tmp_path):
+    rc, calls = _run(tmp_path, tmp_path / "s1", V4L_RANKS="3")
+    assert rc == 2 and not any(c.startswith("train") for c in calls)
