@@ -6,7 +6,7 @@
 
 A session's machine is new each time and ``runs/`` does not survive it, so what an arm measured is kept as one
 JSON line in a tracked file: the validation metrics of its exported weights (``ROOT/eval/ARM/suite/*/table1.csv``,
-columns ``v3world`` and ``allworld``), the cost-volume reliance of each ``pose_scale`` scene, the wall time of the
+columns ``v3world``, ``allworld`` and ``all``, the 8 scenes together), the cost-volume reliance of each ``pose_scale`` scene, the wall time of the
 training command that finished the arm (``ROOT/ARM/.done``; for a resumed arm only its last segment), and the CPU
 and training precision it ran with, since arms are comparable only when trained the same way (TRAINING.md, "v4
 campaign: plan and rules"). ``--table`` prints the recorded arms as a markdown table.
@@ -42,7 +42,7 @@ def arm_record(root: Path, arm: str, steps_scale: float, recipe: str) -> dict:
         rows = {r[0]: r[1:] for r in csv.reader(f)}
     columns = rows["metric"]
     metrics = {world: {m: float(rows[m][columns.index(world)]) for m in METRICS}
-               for world in ("v3world", "allworld") if world in columns}
+               for world in ("v3world", "allworld", "all") if world in columns}
     reliance = {p.stem: json.loads(p.read_text(encoding="utf-8"))["reliance"]
                 for p in sorted(eval_dir.glob("pose_scale-*.json"))}
     done = root / arm / ".done"
