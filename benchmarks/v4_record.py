@@ -97,8 +97,8 @@ def timed(run: Path, role: str, command: list[str]) -> int:
 
 def table(path: Path) -> str:
     """The recorded arms as a markdown table."""
-    lines = ["| arm | steps scale | abs-rel v3 / all-options world | δ<1.25 v3 / all | reliance (mean) | CPU, amp | "
-             "last training segment |", "|---|---|---|---|---|---|---|"]
+    lines = ["| arm | steps scale | abs-rel v3 / all-options world | abs-rel, all 8 scenes | δ<1.25 v3 / all | "
+             "reliance (mean) | CPU, amp | last training segment |", "|---|---|---|---|---|---|---|---|"]
     for line in path.read_text(encoding="utf-8").splitlines():
         if not line.strip():
             continue
@@ -106,10 +106,15 @@ def table(path: Path) -> str:
         m = r["metrics"]
         rel = list(r["reliance"].values())
         mean_rel = sum(rel) / len(rel) if rel else math.nan
+        both = f"{m['all']['abs_rel']:.4f}" if "all" in m else "–"
         lines.append(f"| {r['arm']} | {r['steps_scale']} | {m['v3world']['abs_rel']:.4f} / "
-                     f"{m['allworld']['abs_rel']:.4f} | {m['v3world']['delta1']:.3f} / {m['allworld']['delta1']:.3f} "
-                     f"| {mean_rel:.3f} | {r['cpu']}, {r['amp']} | {r['wall_s'] / 60:.0f} min |")
+                     f"{m['allworld']['abs_rel']:.4f} | {both} | {m['v3world']['delta1']:.3f} / {m['allworld']['delta1']:.3f} "
+                     f"| {mean_rel:.3f} | {r['cpu']}, {r['amp']} | {_minutes(r['wall_s'])} |")
     return "\n".join(lines)
+
+
+def _minutes(seconds: float) -> str:
+    return "–" if math.isnan(seconds) else f"{seconds / 60:.0f} min"
 
 
 def main(argv: list[str]) -> int:

@@ -61,7 +61,7 @@ scaled() { local out=() a; for a in "$@"; do if [[ $a == @* ]]; then out+=("$(st
 recorded() { v4_recorded "$RESULTS" "$1" "$SCALE"; }
 
 DATA=(--data.world mix --data.rooms-fraction 0.75 --data.synthetic-train "${V4L_SCENES:-200}" --data.synthetic-seed 2000
-      --data.synthetic-frames "${V4L_FRAMES:-120}" --data.synthetic-fps 10 --data.cache-frames 3000 --data.workers 1
+      --data.synthetic-frames "${V4L_FRAMES:-120}" --data.synthetic-fps 10 --data.cache-frames 256 --data.workers 1
       --data.frame-cache "$ROOT/frames" --data.live-scenes 16 --data.val-split "$VAL_ROOT/val/val.txt" --data.val-samples 48)
 COMMON=(--preset small --threads 1 --amp "${V4_AMP:-auto}" --arch.backbone efficientnet-lite0 --cost-loss-weight 1.0
         --preview-every 0 --no-progress --seed 0 --ckpt-every 50 --keep-checkpoints 2)

@@ -41,4 +41,4 @@ def test_record_table_lists_the_recorded_arms(tmp_path):
     _run(tmp_path, tmp_path / "root")
     out = subprocess.run([sys.executable, str(REPO / "benchmarks" / "v4_record.py"), "--table",
                           str(tmp_path / "results.jsonl")], capture_output=True, text=True, check=True).stdout
-    assert "| pair-v3 | 1.0 | 0.2500 / 0.3000 | 0.600 / 0.500 |" in out and "pair-clutter" in out
+    assert "| pair-v3 | 1.0 | 0.2500 / 0.3000 | 0.2700 | 0.600 / 0.500 |" in out and "pair-clutter" in out
