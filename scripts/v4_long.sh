@@ -37,9 +37,10 @@ PY=${PYTHON:-.venv/bin/python}
 # shellcheck source=scripts/v4_lib.sh
 source "$(dirname "${BASH_SOURCE[0]}")/v4_lib.sh"
 
-# The campaign world (decided by the ablation's rules 1-2, TRAINING.md): world options and extra data options.
+# The campaign world, decided by the ablation's rules 1-2 (TRAINING.md, "Ablation results"): the v3 world (no world
+# options) with the scale augmentation of pair-scale.
 WORLD_OPTIONS=""
-DATA_EXTRA=""
+DATA_EXTRA="--data.scale-range 0.5 2.0 --data.scale-range-narrow None"
 
 # legs: name -> network, initial weights, training arguments (steps are multiplied by V4L_STEPS_SCALE)
 declare -A LEG_NET=( [pair-1]=pair )
