@@ -47,7 +47,7 @@ declare -A LEG_NET=( [pair-1]=pair )
 declare -A LEG_INIT=( [pair-1]=src/videomvs/weights/pairnet.safetensors )
 declare -A LEG_BATCH=( [pair-1]=8 )  # the global batch; each of the $RANKS processes takes an equal share
 declare -A LEG_ARGS=(
-  [pair-1]="--freeze-backbone-steps 0 --lr 2e-4 --lr-schedule cosine --warmup-steps @50 --steps @4000 --val-every @250 --bn-recalibration-batches 10"
+  [pair-1]="--freeze-backbone-steps 0 --lr 2e-4 --lr-schedule cosine --warmup-steps @50 --steps @2000 --val-every @250 --bn-recalibration-batches 10"
 )
 LEG_ORDER="pair-1"
 

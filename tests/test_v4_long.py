@@ -30,14 +30,14 @@ def test_a_leg_renders_its_frames_then_trains_is_recorded_carried_and_not_run_ag
     assert all("--data.synthetic-train 200" in c and "--data.frame-cache" in c for c in renders)
     assert {c.split("--part ")[1].split()[0] for c in renders} == {"0", "1"}
     train = next(c for c in calls if c.startswith("train"))
-    assert "--init-from src/videomvs/weights/pairnet.safetensors" in train and "--steps 4000" in train and "--batch-size 8" in train
+    assert "--init-from src/videomvs/weights/pairnet.safetensors" in train and "--steps 2000" in train and "--batch-size 8" in train
     assert "--data.frame-cache" in train and "--data.live-scenes 16" in train
     row = json.loads((tmp_path / "long.jsonl").read_text())
     assert row["arm"] == "pair-1" and row["metrics"]["v3world"]["abs_rel"] == 0.25
     roles = [c["role"] for c in row["chunks"]]
     assert sorted(roles) == ["prerender", "prerender", "train"]
     train_chunk = next(c for c in row["chunks"] if c["role"] == "train")
-    assert (train_chunk["start_step"], train_chunk["end_step"], train_chunk["rc"]) == (0, 4000, 0)
+    assert (train_chunk["start_step"], train_chunk["end_step"], train_chunk["rc"]) == (0, 2000, 0)
     assert train_chunk["wall_s"] >= 1.0
     assert (tmp_path / "carry" / "pair-1.safetensors").is_file()
     assert any("--fp16" in c for c in calls if c.startswith("export-weights"))
@@ -58,9 +58,9 @@ def test_a_killed_leg_stops_the_chain_and_resumes(tmp_path):
     rc, calls = _run(tmp_path, tmp_path / "s1", V4L_STEPS_SCALE="0.01")
     assert rc == 0
     train = next(c for c in calls if c.startswith("train"))
-    assert "--resume" in train and "--steps 40" in train and "--warmup-steps 1" in train
+    assert "--resume" in train and "--steps 20" in train and "--warmup-steps 1" in train
     chunks = json.loads((tmp_path / "long.jsonl").read_text())["chunks"]
-    assert [(c["start_step"], c["end_step"], c["rc"]) for c in chunks] == [(0, 2, 137), (2, 40, 0)]
+    assert [(c["start_step"], c["end_step"], c["rc"]) for c in chunks] == [(0, 2, 137), (2, 20, 0)]
 
 
 def test_baseline_records_the_bundled_weights(tmp_path):
