@@ -43,13 +43,16 @@ WORLD_OPTIONS=""
 DATA_EXTRA="--data.scale-range 0.5 2.0 --data.scale-range-narrow None"
 
 # legs: name -> network, initial weights, training arguments (steps are multiplied by V4L_STEPS_SCALE)
-declare -A LEG_NET=( [pair-1]=pair )
-declare -A LEG_INIT=( [pair-1]=src/videomvs/weights/pairnet.safetensors )
-declare -A LEG_BATCH=( [pair-1]=8 )  # the global batch; each of the $RANKS processes takes an equal share
+# fusion-1 (written on 2026-12-24 before it ran, from pair-1's measured throughput): v3's stage proportions (rule 3)
+# at 8,000 steps, starting from the carried pair-1 network (rule L1 decides whether that or v3's pair network).
+declare -A LEG_NET=( [pair-1]=pair [fusion-1]=fusion )
+declare -A LEG_INIT=( [pair-1]=src/videomvs/weights/pairnet.safetensors [fusion-1]="$CARRY/pair-1.safetensors" )
+declare -A LEG_BATCH=( [pair-1]=8 [fusion-1]=2 )  # the global batch; each of the $RANKS processes takes a share
 declare -A LEG_ARGS=(
   [pair-1]="--freeze-backbone-steps 0 --lr 2e-4 --lr-schedule cosine --warmup-steps @50 --steps @2000 --val-every @250 --bn-recalibration-batches 10"
+  [fusion-1]="--init-decoder --bn-recalibration-batches 20 --lr 2e-4 --lr-schedule cosine --warmup-steps @50 --finetune-lr 5e-5 --cell-decoder-steps @550 --fpn-encoder-steps @550 --everything-steps @5520 --cell-finetune-steps @1380 --val-every @500"
 )
-LEG_ORDER="pair-1"
+LEG_ORDER="pair-1 fusion-1"
 
 log() { echo "[v4-long $(date +%H:%M:%S)] $*"; }
 wanted() { [ -z "${V4L_LEGS:-}" ] || [[ " $V4L_LEGS " == *" $1 "* ]]; }
@@ -73,6 +76,7 @@ COMMON=(--preset small --threads 1 --amp "${V4_AMP:-auto}" --arch.backbone effic
 train_leg() {
   local leg=$1 run="$ROOT/$1" resume=() opts=()
   if [ -f "$run/.done" ]; then log "$leg: trained, skipped"; return 0; fi
+  [ -f "${LEG_INIT[$leg]}" ] || { log "$leg: its initial weights ${LEG_INIT[$leg]} are missing"; return 2; }
   if compgen -G "$run/checkpoints/step_*.pt" > /dev/null; then resume=(--resume); log "$leg: resuming";
   else rm -rf "$run"; log "$leg: starting from ${LEG_INIT[$leg]}"; fi
   [ -n "$WORLD_OPTIONS" ] && opts=(--data.synthetic-options $WORLD_OPTIONS)
@@ -118,8 +122,7 @@ run_legs() {
     if recorded "$leg"; then log "$leg: recorded in $RESULTS, skipped"; continue; fi
     train_leg "$leg"
     mkdir -p "$ROOT/weights"
-    local w="$ROOT/weights/$leg.safetensors" pick=()
-    [ "${LEG_NET[$leg]}" = pair ] && pick=(--checkpoint best)
+    local w="$ROOT/weights/$leg.safetensors" pick=(--checkpoint best)  # rule 5: best validated (latest stage)
     [ -f "$w" ] || "$VM" export-weights "$ROOT/$leg" "${pick[@]}" --out "$w" --note "v4 campaign leg $leg"
     evaluate "$leg" "${LEG_NET[$leg]}" "$w"
     record "$leg" "options: ${WORLD_OPTIONS:-none}; data: ${DATA_EXTRA:-default}; ${LEG_ARGS[$leg]}"

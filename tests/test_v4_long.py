@@ -21,7 +21,7 @@ def _run(tmp_path: Path, root: Path, *, what: str = "run", **env_extra: str) -> 
 
 
 def test_a_leg_renders_its_frames_then_trains_is_recorded_carried_and_not_run_again(tmp_path):
-    rc, calls = _run(tmp_path, tmp_path / "s1", V4L_RENDER_CORES="0 0")
+    rc, calls = _run(tmp_path, tmp_path / "s1", V4L_RENDER_CORES="0 0", V4L_LEGS="pair-1")
     assert rc == 0
     names = [c.split()[0] for c in calls]
     assert names.count("train") == 1 and names.count("prerender") == 2 and names.count("evaluate-suite") == 1
@@ -41,7 +41,7 @@ def test_a_leg_renders_its_frames_then_trains_is_recorded_carried_and_not_run_ag
     assert train_chunk["wall_s"] >= 1.0
     assert (tmp_path / "carry" / "pair-1.safetensors").is_file()
     assert any("--fp16" in c for c in calls if c.startswith("export-weights"))
-    rc, calls = _run(tmp_path, tmp_path / "s2")  # a new session: the run folders are gone, the record is kept
+    rc, calls = _run(tmp_path, tmp_path / "s2", V4L_LEGS="pair-1")  # a new session: the run folders are gone, the record is kept
     assert rc == 0 and not any(c.startswith("train") for c in calls)
 
 
@@ -52,10 +52,10 @@ def test_a_failed_prerender_stops_the_leg_before_training(tmp_path):
 
 
 def test_a_killed_leg_stops_the_chain_and_resumes(tmp_path):
-    rc, calls = _run(tmp_path, tmp_path / "s1", FAKE_DIE="1", V4L_STEPS_SCALE="0.01")
+    rc, calls = _run(tmp_path, tmp_path / "s1", FAKE_DIE="1", V4L_STEPS_SCALE="0.01", V4L_LEGS="pair-1")
     assert rc == 137 and not (tmp_path / "long.jsonl").exists()
     assert not (tmp_path / "s1" / "pair-1" / ".done").exists()
-    rc, calls = _run(tmp_path, tmp_path / "s1", V4L_STEPS_SCALE="0.01")
+    rc, calls = _run(tmp_path, tmp_path / "s1", V4L_STEPS_SCALE="0.01", V4L_LEGS="pair-1")
     assert rc == 0
     train = next(c for c in calls if c.startswith("train"))
     assert "--resume" in train and "--steps 20" in train and "--warmup-steps 1" in train
@@ -75,3 +75,17 @@ def test_baseline_records_the_bundled_weights(tmp_path):
 def test_the_global_batch_must_split_evenly_between_the_processes(tmp_path):
     rc, calls = _run(tmp_path, tmp_path / "s1", V4L_RANKS="3")
     assert rc == 2 and not any(c.startswith("train") for c in calls)
+
+
+def test_the_fusion_leg_starts_from_the_carried_pair_network(tmp_path):
+    rc, calls = _run(tmp_path, tmp_path / "s1", V4L_LEGS="fusion-1")
+    assert rc == 2 and not any(c.startswith("train") for c in calls)  # no carried pair-1 weights yet
+    rc, calls = _run(tmp_path, tmp_path / "s1")  # both legs: pair-1, then fusion-1 from its carry
+    assert rc == 0
+    trains = [c for c in calls if c.startswith("train")]
+    assert [t.split()[1] for t in trains] == ["pair", "fusion"]
+    fusion = trains[1]
+    assert f"--init-from {tmp_path / 'carry' / 'pair-1.safetensors'}" in fusion and "--init-decoder" in fusion
+    assert "--batch-size 2" in fusion and "--everything-steps 5520" in fusion and "--cell-finetune-steps 1380" in fusion
+    rows = [json.loads(line) for line in (tmp_path / "long.jsonl").read_text().splitlines()]
+    assert [r["arm"] for r in rows] == ["pair-1", "fusion-1"] and (tmp_path / "carry" / "fusion-1.safetensors").is_file()
