@@ -201,12 +201,13 @@ class SyntheticSource:
             from videomvs.synthetic import SyntheticScene
 
             self._scene = SyntheticScene(self.config)
-        live = SyntheticSource._live
-        live[id(self)] = self
-        live.move_to_end(id(self))
-        while SyntheticSource.max_live_scenes > 0 and len(live) > SyntheticSource.max_live_scenes:
-            _, oldest = live.popitem(last=False)
-            oldest._scene = None
+        if SyntheticSource.max_live_scenes > 0:  # without a limit nothing is registered: a source owns its scene
+            live = SyntheticSource._live
+            live[id(self)] = self
+            live.move_to_end(id(self))
+            while len(live) > SyntheticSource.max_live_scenes:
+                _, oldest = live.popitem(last=False)
+                oldest._scene = None
         image, depth = self._scene.render(i)
         return np.ascontiguousarray(image), np.ascontiguousarray(depth, dtype=np.float32)
 
