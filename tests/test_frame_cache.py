@@ -175,3 +175,11 @@ def test_scenes_are_built_only_to_render_and_at_most_max_live_scenes(tmp_path: P
     cached = SyntheticSource(_config(seed=3), cache_frames=0, frame_cache=tmp_path)
     assert np.array_equal(cached.world_T_cam, a.world_T_cam) and np.array_equal(cached.K_33, a.K_33)
     assert np.array_equal(cached.frame(2)[1], first[1])
+
+
+def test_without_a_limit_a_source_owns_its_scene(monkeypatch) -> None:
+    monkeypatch.setattr(SyntheticSource, "max_live_scenes", 0)
+    monkeypatch.setattr(SyntheticSource, "_live", type(SyntheticSource._live)())
+    a = SyntheticSource(_config(seed=5), cache_frames=0)
+    a.frame(0)
+    assert a._scene is not None and len(SyntheticSource._live) == 0  # nothing keeps it alive after the source
