@@ -4,12 +4,13 @@
     .venv/bin/python benchmarks/v4_record.py --table benchmarks/results/v4_ablation.jsonl
     .venv/bin/python benchmarks/v4_record.py --timed RUN ROLE -- COMMAND...     (scripts/v4_long.sh)
 
-A session's machine is new each time and ``runs/`` does not survive it, so what an arm measured is kept as one
-JSON line in a tracked file: the validation metrics of its exported weights (``ROOT/eval/ARM/suite/*/table1.csv``,
-columns ``v3world``, ``allworld`` and ``all``, the 8 scenes together), the cost-volume reliance of each ``pose_scale`` scene, the wall time of the
-training command that finished the arm (``ROOT/ARM/.done``; for a resumed arm only its last segment), and the CPU
-and training precision it ran with, since arms are comparable only when trained the same way (TRAINING.md, "v4
-campaign: plan and rules"). ``--table`` prints the recorded arms as a markdown table.
+A session's machine is new each time and ``runs/`` does not survive it, so what an arm measured is kept as one JSON
+line in a tracked file: the validation metrics of its exported weights (``ROOT/eval/ARM/suite/*/table1.csv``,
+columns ``v3world``, ``allworld`` and ``all``, the 8 scenes together), the cost-volume reliance of each
+``pose_scale`` scene, the wall time of the training command that finished the arm (``ROOT/ARM/.done``; for a resumed
+arm only its last segment), and the CPU and training precision it ran with, since arms are comparable only when
+trained the same way (TRAINING.md, "v4 campaign: plan and rules"). ``--table`` prints the recorded arms as a
+markdown table.
 
 ``--timed RUN ROLE -- COMMAND...`` runs COMMAND (a training or prerender process of the long runs), forwards
 SIGTERM/SIGINT to it, and appends one line to ``RUN/chunks.jsonl``: the role, the run's newest checkpoint step
@@ -108,7 +109,8 @@ def table(path: Path) -> str:
         mean_rel = sum(rel) / len(rel) if rel else math.nan
         both = f"{m['all']['abs_rel']:.4f}" if "all" in m else "–"
         lines.append(f"| {r['arm']} | {r['steps_scale']} | {m['v3world']['abs_rel']:.4f} / "
-                     f"{m['allworld']['abs_rel']:.4f} | {both} | {m['v3world']['delta1']:.3f} / {m['allworld']['delta1']:.3f} "
+                     f"{m['allworld']['abs_rel']:.4f} | {both} | {m['v3world']['delta1']:.3f} / "
+                     f"{m['allworld']['delta1']:.3f} "
                      f"| {mean_rel:.3f} | {r['cpu']}, {r['amp']} | {_minutes(r['wall_s'])} |")
     return "\n".join(lines)
 

@@ -1,17 +1,17 @@
 """An on-disk cache of rendered synthetic frames (``--data.frame-cache DIR``).
 
-Rendering a rooms frame costs 0.2–0.7 s on one core, more than a training step of the ``small`` networks, and the
-in-memory LRU cache of :class:`videomvs.train.data.SyntheticSource` is lost whenever a run stops: a resumed chunk,
+Rendering the 16 frames of a pair batch costs 1–3 s on one core of the AMD EPYC Zen 4 (about 0.06 s a rooms frame
+in the v3 world, 0.18 s with every world option), more than the training step itself, and the in-memory LRU cache of :class:`videomvs.train.data.SyntheticSource` is lost whenever a run stops: a resumed chunk,
 the fusion stage after the pair stage and a second run over the same scenes all render the same frames again.
 With a frame cache each frame is rendered once and then read back from ``DIR``.
 
 Layout: ``DIR/<world>-seed<seed>-<key>/`` holds ``scene.json`` (the scene's :class:`SyntheticConfig` and the
-fingerprint, for people), ``cameras.npz`` (its poses and intrinsics) and one ``NNNNNN.npz`` per frame (``image`` (H, W, 3) uint8 RGB, ``depth`` (H, W) float32
-metres, compressed). ``key`` hashes the whole configuration and the renderer's fingerprint (the source code of
-``videomvs.synthetic`` and the package version), so a changed world or renderer never reads stale frames; the
-Debian asset packages are fixed by the distribution and not hashed. Files are written atomically; a file that
-cannot be read back (or has the wrong shape) is rendered again and replaced. Frames read from the cache are the
-rendered bytes, so training is bit for bit the same with or without it.
+fingerprint, for people), ``cameras.npz`` (its poses and intrinsics) and one ``NNNNNN.npz`` per frame
+(``image`` (H, W, 3) uint8 RGB, ``depth`` (H, W) float32 metres, compressed). ``key`` hashes the whole configuration and the
+renderer's fingerprint (the source code of ``videomvs.synthetic`` and the package version), so a changed world or
+renderer never reads stale frames; the Debian asset packages are fixed by the distribution and not hashed. Files are
+written atomically; a file that cannot be read back (or has the wrong shape) is rendered again and replaced. Frames
+read from the cache are the rendered bytes, so training is bit for bit the same with or without it.
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from videomvs.io_utils import atomic_path, write_text_atomic
+from videomvs.io_utils import write_bytes_atomic, write_text_atomic
 
 FORMAT = "videomvs-frame-cache/1"
 
@@ -71,12 +71,10 @@ class FrameCache:
 
     def load(self, i: int) -> tuple[np.ndarray, np.ndarray] | None:
         """Frame ``i`` as (image (H, W, 3) uint8, depth (H, W) float32), or None when it is not (validly) cached."""
-        path = self.path(i)
-        try:
-            with np.load(path, allow_pickle=False) as data:
-                image, depth = data["image"], data["depth"]
-        except (FileNotFoundError, KeyError, ValueError, OSError, EOFError, zipfile.BadZipFile):
+        arrays = _read_npz(self.path(i), ("image", "depth"))
+        if arrays is None:
             return None
+        image, depth = arrays
         if (image.dtype != np.uint8 or image.shape != (*self.shape, 3) or depth.dtype != np.float32
                 or depth.shape != self.shape):
             return None
@@ -84,11 +82,10 @@ class FrameCache:
 
     def load_cameras(self) -> tuple[np.ndarray, np.ndarray] | None:
         """The scene's (N, 4, 4) world_T_cam and (3, 3) K (float64), or None when they are not cached."""
-        try:
-            with np.load(self.folder / "cameras.npz", allow_pickle=False) as data:
-                world_T_cam, K_33 = data["world_T_cam"], data["K_33"]
-        except (FileNotFoundError, KeyError, ValueError, OSError, EOFError, zipfile.BadZipFile):
+        arrays = _read_npz(self.folder / "cameras.npz", ("world_T_cam", "K_33"))
+        if arrays is None:
             return None
+        world_T_cam, K_33 = arrays
         n = int(self.config.n_frames)
         if world_T_cam.shape != (n, 4, 4) or K_33.shape != (3, 3) or world_T_cam.dtype != np.float64:
             return None
@@ -97,10 +94,8 @@ class FrameCache:
     def store_cameras(self, world_T_cam: np.ndarray, K_33: np.ndarray) -> None:
         """Write the scene's poses and intrinsics atomically (``cameras.npz``)."""
         self._write_meta()
-        buffer = io.BytesIO()
-        np.savez(buffer, world_T_cam=np.asarray(world_T_cam, np.float64), K_33=np.asarray(K_33, np.float64))
-        with atomic_path(self.folder / "cameras.npz") as tmp:
-            tmp.write_bytes(buffer.getvalue())
+        _write_npz(self.folder / "cameras.npz", compressed=False, world_T_cam=np.asarray(world_T_cam, np.float64),
+                   K_33=np.asarray(K_33, np.float64))
 
     def _write_meta(self) -> None:
         if not (self.folder / "scene.json").is_file():
@@ -111,8 +106,21 @@ class FrameCache:
     def store(self, i: int, image: np.ndarray, depth: np.ndarray) -> None:
         """Write frame ``i`` atomically (and the scene's ``scene.json`` on the first write)."""
         self._write_meta()
-        buffer = io.BytesIO()
-        np.savez_compressed(buffer, image=np.ascontiguousarray(image, dtype=np.uint8),
-                            depth=np.ascontiguousarray(depth, dtype=np.float32))
-        with atomic_path(self.path(i)) as tmp:
-            tmp.write_bytes(buffer.getvalue())
+        _write_npz(self.path(i), compressed=True, image=np.ascontiguousarray(image, dtype=np.uint8),
+                   depth=np.ascontiguousarray(depth, dtype=np.float32))
+
+
+def _read_npz(path: Path, names: tuple[str, ...]) -> tuple[np.ndarray, ...] | None:
+    """The named arrays of an ``.npz`` file, or None when it is missing, damaged or lacks one of them."""
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            return tuple(data[name] for name in names)
+    except (FileNotFoundError, KeyError, ValueError, OSError, EOFError, zipfile.BadZipFile):
+        return None
+
+
+def _write_npz(path: Path, *, compressed: bool, **arrays: np.ndarray) -> None:
+    """Write ``arrays`` as an ``.npz`` file atomically."""
+    buffer = io.BytesIO()
+    (np.savez_compressed if compressed else np.savez)(buffer, **arrays)
+    write_bytes_atomic(path, buffer.getvalue())
