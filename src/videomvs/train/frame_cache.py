@@ -1,13 +1,14 @@
 """An on-disk cache of rendered synthetic frames (``--data.frame-cache DIR``).
 
-Rendering the 16 frames of a pair batch costs 1–3 s on one core of the AMD EPYC Zen 4 (about 0.06 s a rooms frame
-in the v3 world, 0.18 s with every world option), more than the training step itself, and the in-memory LRU cache of :class:`videomvs.train.data.SyntheticSource` is lost whenever a run stops: a resumed chunk,
-the fusion stage after the pair stage and a second run over the same scenes all render the same frames again.
-With a frame cache each frame is rendered once and then read back from ``DIR``.
+Rendering the 16 frames of a pair batch costs 1–3 s on one core of the AMD EPYC Zen 4 (about 0.06 s a rooms frame in
+the v3 world, 0.18 s with every world option), more than the training step itself, and the in-memory LRU cache of
+:class:`videomvs.train.data.SyntheticSource` is lost whenever a run stops: a resumed chunk, the fusion stage after
+the pair stage and a second run over the same scenes all render the same frames again. With a frame cache each frame
+is rendered once and then read back from ``DIR``.
 
 Layout: ``DIR/<world>-seed<seed>-<key>/`` holds ``scene.json`` (the scene's :class:`SyntheticConfig` and the
-fingerprint, for people), ``cameras.npz`` (its poses and intrinsics) and one ``NNNNNN.npz`` per frame
-(``image`` (H, W, 3) uint8 RGB, ``depth`` (H, W) float32 metres, compressed). ``key`` hashes the whole configuration and the
+fingerprint, for people), ``cameras.npz`` (its poses and intrinsics) and one ``NNNNNN.npz`` per frame (``image``
+(H, W, 3) uint8 RGB, ``depth`` (H, W) float32 metres, compressed). ``key`` hashes the whole configuration and the
 renderer's fingerprint (the source code of ``videomvs.synthetic`` and the package version), so a changed world or
 renderer never reads stale frames; the Debian asset packages are fixed by the distribution and not hashed. Files are
 written atomically; a file that cannot be read back (or has the wrong shape) is rendered again and replaced. Frames
