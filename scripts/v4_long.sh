@@ -9,6 +9,10 @@
 #           A recorded leg's fp16 weights are written to $V4L_CARRY/LEG.safetensors, the next leg's start.
 # baseline  evaluate the bundled v3 pair and fusion weights the same way (legs v3-pair, v3-fusion)
 # table     the recorded legs, their chunks and the CPU-hours so far
+# real PAIR_LEG FUSION_LEG
+#           step 6, once the last legs are chosen by rule L1 (rule L3): the carried weights of the two legs against the
+#           bundled v3 ones on the held-out synthetic scenes, HoloLens and ICL-NUIM, the HoloLens reliance, the
+#           bundling decision and the goals (benchmarks/v4_real.py; recorded in benchmarks/results/v4_real.json)
 #
 # Why legs. A session's machine is new and runs/ does not survive it, so the campaign is cut into legs that each
 # fit in one session; a leg is resumable with --resume inside its session (every chunk: the training command's
@@ -148,5 +152,7 @@ case "$what" in
   run) run_legs ;;
   baseline) baseline ;;
   table) "$PY" benchmarks/v4_record.py --table "$RESULTS" ;;
-  *) echo "usage: $0 [run|baseline|table]" >&2; exit 2 ;;
+  real) [ $# = 3 ] || { echo "usage: $0 real PAIR_LEG FUSION_LEG" >&2; exit 2; }
+    "$PY" benchmarks/v4_real.py --pair "$CARRY/$2.safetensors" --fusion "$CARRY/$3.safetensors" --out "$ROOT/real" ;;
+  *) echo "usage: $0 [run|baseline|table|real PAIR_LEG FUSION_LEG]" >&2; exit 2 ;;
 esac

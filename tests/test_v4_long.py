@@ -89,3 +89,8 @@ def test_the_fusion_leg_starts_from_the_carried_pair_network(tmp_path):
     assert "--batch-size 2" in fusion and "--everything-steps 5520" in fusion and "--cell-finetune-steps 1380" in fusion
     rows = [json.loads(line) for line in (tmp_path / "long.jsonl").read_text().splitlines()]
     assert [r["arm"] for r in rows] == ["pair-1", "fusion-1"] and (tmp_path / "carry" / "fusion-1.safetensors").is_file()
+
+
+def test_real_wants_the_two_legs(tmp_path):
+    rc, calls = _run(tmp_path, tmp_path / "s1", what="real")
+    assert rc == 2 and calls == []
