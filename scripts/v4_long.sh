@@ -49,14 +49,19 @@ DATA_EXTRA="--data.scale-range 0.5 2.0 --data.scale-range-narrow None"
 # legs: name -> network, initial weights, training arguments (steps are multiplied by V4L_STEPS_SCALE)
 # fusion-1 (written on 2026-12-24 before it ran, from pair-1's measured throughput): v3's stage proportions (rule 3)
 # at 8,000 steps, starting from the carried pair-1 network (rule L1 decides whether that or v3's pair network).
-declare -A LEG_NET=( [pair-1]=pair [fusion-1]=fusion )
+# fusion-2 (written on 2026-12-24 before it ran, from fusion-1's measured throughput): rule L1 picks its start when
+# it begins (resolve_leg): from fusion-1's carry, the stages everything and cell_finetune at half of fusion-1's
+# rates, if fusion-1 beat v3-fusion; otherwise fusion-1's start and recipe again. 200 new scenes (seeds 2200-2399).
+declare -A LEG_NET=( [pair-1]=pair [fusion-1]=fusion [fusion-2]=fusion )
 declare -A LEG_INIT=( [pair-1]=src/videomvs/weights/pairnet.safetensors [fusion-1]="$CARRY/pair-1.safetensors" )
-declare -A LEG_BATCH=( [pair-1]=8 [fusion-1]=2 )  # the global batch; each of the $RANKS processes takes a share
+declare -A LEG_BATCH=( [pair-1]=8 [fusion-1]=2 [fusion-2]=2 )  # the global batch; each of the $RANKS processes takes a share
+declare -A LEG_SEED=( [pair-1]=2000 [fusion-1]=2000 [fusion-2]=2200 )  # the first training scene's seed
 declare -A LEG_ARGS=(
   [pair-1]="--freeze-backbone-steps 0 --lr 2e-4 --lr-schedule cosine --warmup-steps @50 --steps @2000 --val-every @250 --bn-recalibration-batches 10"
   [fusion-1]="--init-decoder --bn-recalibration-batches 20 --lr 2e-4 --lr-schedule cosine --warmup-steps @50 --finetune-lr 5e-5 --cell-decoder-steps @550 --fpn-encoder-steps @550 --everything-steps @5520 --cell-finetune-steps @1380 --val-every @500"
 )
-LEG_ORDER="pair-1 fusion-1"
+FUSION2_CONTINUE="--stages everything cell_finetune --bn-recalibration-batches 20 --lr 1e-4 --lr-schedule cosine --warmup-steps @50 --finetune-lr 2.5e-5 --everything-steps @6600 --cell-finetune-steps @1650 --val-every @500"
+LEG_ORDER="pair-1 fusion-1 fusion-2"
 
 log() { echo "[v4-long $(date +%H:%M:%S)] $*"; }
 wanted() { [ -z "${V4L_LEGS:-}" ] || [[ " $V4L_LEGS " == *" $1 "* ]]; }
@@ -68,11 +73,21 @@ scaled() { local out=() a; for a in "$@"; do if [[ $a == @* ]]; then out+=("$(st
            echo "${out[@]}"; }
 recorded() { v4_recorded "$RESULTS" "$1" "$SCALE"; }
 
-DATA=(--data.world mix --data.rooms-fraction 0.75 --data.synthetic-train "${V4L_SCENES:-200}" --data.synthetic-seed 2000
+DATA=(--data.world mix --data.rooms-fraction 0.75 --data.synthetic-train "${V4L_SCENES:-200}"
       --data.synthetic-frames "${V4L_FRAMES:-120}" --data.synthetic-fps 10 --data.cache-frames 256 --data.workers 1
       --data.frame-cache "$ROOT/frames" --data.live-scenes 16 --data.val-split "$VAL_ROOT/val/val.txt" --data.val-samples 48)
 COMMON=(--preset small --threads 1 --amp "${V4_AMP:-auto}" --arch.backbone efficientnet-lite0 --cost-loss-weight 1.0
         --preview-every 0 --no-progress --seed 0 --ckpt-every 50 --keep-checkpoints 2)
+
+# resolve_leg LEG: the start and arguments of a leg that rule L1 decides when it begins (fusion-2)
+resolve_leg() {
+  [ "$1" = fusion-2 ] || return 0
+  local beats
+  beats=$(v4_beats "$RESULTS" fusion-1 v3-fusion "$SCALE") || { log "fusion-2: rule L1 needs the records of fusion-1 and v3-fusion (run: $0 baseline)"; return 2; }
+  if [ "$beats" = yes ]; then LEG_INIT[fusion-2]="$CARRY/fusion-1.safetensors" LEG_ARGS[fusion-2]=$FUSION2_CONTINUE
+  else LEG_INIT[fusion-2]=${LEG_INIT[fusion-1]} LEG_ARGS[fusion-2]=${LEG_ARGS[fusion-1]}; fi
+  log "fusion-2: rule L1 (fusion-1 beat v3-fusion: $beats): from ${LEG_INIT[fusion-2]}"
+}
 
 # train_leg LEG: render the leg's frames into the frame cache (scene by scene, one process per core of
 # $RENDER_CORES), then train (or resume) on $TRAIN_CORES with $RANKS processes (torchrun), reading them. Rendering whole scenes in order builds each
@@ -90,7 +105,7 @@ train_leg() {
     log "$leg: rendering the frames on core(s) $RENDER_CORES"
     for k in "${!cores[@]}"; do
       $(on "${cores[$k]}") "$PY" benchmarks/v4_record.py --timed "$run" prerender -- "$VM" prerender "${DATA[@]}" \
-        "${opts[@]}" --part "$k" --parts "${#cores[@]}" --no-progress &
+        "${opts[@]}" --data.synthetic-seed "${LEG_SEED[$leg]}" --part "$k" --parts "${#cores[@]}" --no-progress &
       pids+=($!)
     done
     for k in "${pids[@]}"; do wait "$k" || { log "$leg: prerender failed"; return 1; }; done
@@ -101,6 +116,7 @@ train_leg() {
   # shellcheck disable=SC2046
   $(on "$TRAIN_CORES") "$PY" benchmarks/v4_record.py --timed "$run" train -- \
     "${launch[@]}" train "${LEG_NET[$leg]}" "${COMMON[@]}" --init-from "${LEG_INIT[$leg]}" "${DATA[@]}" "${opts[@]}" \
+    --data.synthetic-seed "${LEG_SEED[$leg]}" \
     --batch-size $((LEG_BATCH[$leg] / RANKS)) $(scaled ${LEG_ARGS[$leg]}) --out "$run" "${resume[@]}" || rc=$?
   [ "$rc" = 0 ] || { log "$leg: training stopped with status $rc (resume: run this script again)"; return "$rc"; }
   local wall
@@ -124,12 +140,13 @@ run_legs() {
   for leg in $LEG_ORDER; do
     wanted "$leg" || continue
     if recorded "$leg"; then log "$leg: recorded in $RESULTS, skipped"; continue; fi
+    resolve_leg "$leg"
     train_leg "$leg"
     mkdir -p "$ROOT/weights"
     local w="$ROOT/weights/$leg.safetensors" pick=(--checkpoint best)  # rule 5: best validated (latest stage)
     [ -f "$w" ] || "$VM" export-weights "$ROOT/$leg" "${pick[@]}" --out "$w" --note "v4 campaign leg $leg"
     evaluate "$leg" "${LEG_NET[$leg]}" "$w"
-    record "$leg" "options: ${WORLD_OPTIONS:-none}; data: ${DATA_EXTRA:-default}; ${LEG_ARGS[$leg]}"
+    record "$leg" "from ${LEG_INIT[$leg]}; seeds from ${LEG_SEED[$leg]}; options: ${WORLD_OPTIONS:-none}; data: ${DATA_EXTRA:-default}; ${LEG_ARGS[$leg]}"
     mkdir -p "$CARRY"
     [ -f "$CARRY/$leg.safetensors" ] || "$VM" export-weights "$ROOT/$leg" "${pick[@]}" --fp16 \
       --out "$CARRY/$leg.safetensors" --note "v4 campaign leg $leg (TRAINING.md, 'v4 campaign: the long runs')"

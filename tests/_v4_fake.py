@@ -3,7 +3,8 @@ it logs each command line to $FAKE_LOG and writes the files the scripts read, so
 
 train writes config.json and a checkpoint at --steps (with FAKE_DIE set, a fresh run dies with status 137 after
 a checkpoint at step 2); prerender takes half a second (fails with FAKE_RENDER_FAIL set); evaluate-suite writes a table1.csv
-with abs-rel 0.25 / 0.30 on the v3world / allworld halves."""
+with abs-rel 0.25 / 0.30 on the v3world / allworld halves and 0.27 over all 8 scenes (FAKE_SCORES="NAME=V ..." sets the
+latter for the weights file named NAME)."""
 
 from __future__ import annotations
 
@@ -18,9 +19,9 @@ REPO = Path(__file__).resolve().parents[1]
 FAKE_CLI = r"""#!/usr/bin/env bash
 echo "$*" >> "$FAKE_LOG"
 cmd=$1; shift
-out=""; prev=""; run=""; resume=0; steps=0
+out=""; prev=""; run=""; resume=0; steps=0; weights=""
 for a in "$@"; do
-  [ "$prev" = "--out" ] && out=$a; [ "$prev" = "--run" ] && run=$a; [ "$prev" = "--steps" ] && steps=$a
+  [ "$prev" = "--out" ] && out=$a; [ "$prev" = "--run" ] && run=$a; [ "$prev" = "--steps" ] && steps=$a; [ "$prev" = "--weights" ] && weights=$a
   [ "$a" = "--resume" ] && resume=1; prev=$a
 done
 case "$cmd" in
@@ -29,8 +30,9 @@ case "$cmd" in
     [ "$steps" = 0 ] || { sleep 1; touch "$out/checkpoints/step_$(printf %09d "$steps").pt"; } ;;
   prerender) [ -z "$run" ] || [ -f "$run/config.json" ] || exit 3; sleep 0.5; [ -z "${FAKE_RENDER_FAIL:-}" ] || exit 2 ;;
   export-weights) mkdir -p "$(dirname "$out")"; echo w > "$out" ;;
-  evaluate-suite) mkdir -p "$out/online-nmeas2"; echo study > "$out/study.md"
-    printf 'metric,v3world,allworld,all\nabs_rel,0.25,0.30,0.27\ndelta1,0.6,0.5,0.55\nrmse,1.0,1.2,1.1\n' \
+  evaluate-suite) mkdir -p "$out/online-nmeas2"; echo study > "$out/study.md"; w=$(basename "$weights"); all=0.27
+    for kv in ${FAKE_SCORES:-}; do [ "${kv%%=*}" = "$w" ] && all=${kv#*=}; done
+    printf 'metric,v3world,allworld,all\nabs_rel,0.25,0.30,%s\ndelta1,0.6,0.5,0.55\nrmse,1.0,1.2,1.1\n' "$all" \
       > "$out/online-nmeas2/table1.csv" ;;
   synth) ;;
 esac

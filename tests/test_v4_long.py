@@ -80,7 +80,7 @@ def test_the_global_batch_must_split_evenly_between_the_processes(tmp_path):
 def test_the_fusion_leg_starts_from_the_carried_pair_network(tmp_path):
     rc, calls = _run(tmp_path, tmp_path / "s1", V4L_LEGS="fusion-1")
     assert rc == 2 and not any(c.startswith("train") for c in calls)  # no carried pair-1 weights yet
-    rc, calls = _run(tmp_path, tmp_path / "s1")  # both legs: pair-1, then fusion-1 from its carry
+    rc, calls = _run(tmp_path, tmp_path / "s1", V4L_LEGS="pair-1 fusion-1")  # pair-1, then fusion-1 from its carry
     assert rc == 0
     trains = [c for c in calls if c.startswith("train")]
     assert [t.split()[1] for t in trains] == ["pair", "fusion"]
@@ -94,3 +94,36 @@ def test_the_fusion_leg_starts_from_the_carried_pair_network(tmp_path):
 def test_real_wants_the_two_legs(tmp_path):
     rc, calls = _run(tmp_path, tmp_path / "s1", what="real")
     assert rc == 2 and calls == []
+
+
+def _fusion2(tmp_path: Path, scores: str, baseline: bool = True) -> tuple[int, list[str]]:
+    """pair-1 and fusion-1 (and the v3 baseline) in one session, then fusion-2 in the next; fusion-2's calls."""
+    if baseline:
+        assert _run(tmp_path, tmp_path / "s1", what="baseline", FAKE_SCORES=scores)[0] == 0
+    assert _run(tmp_path, tmp_path / "s1", V4L_LEGS="pair-1 fusion-1", FAKE_SCORES=scores)[0] == 0
+    return _run(tmp_path, tmp_path / "s2", V4L_RENDER_CORES="0", FAKE_SCORES=scores)
+
+
+def test_fusion_2_continues_fusion_1_when_rule_l1_carries_it(tmp_path):
+    rc, calls = _fusion2(tmp_path, "fusion-1.safetensors=0.20 fusionnet.safetensors=0.21")
+    assert rc == 0
+    train = next(c for c in calls if c.startswith("train"))  # pair-1 and fusion-1 are recorded: only fusion-2 runs
+    assert f"--init-from {tmp_path / 'carry' / 'fusion-1.safetensors'}" in train and "--init-decoder" not in train
+    assert "--stages everything cell_finetune" in train and "--everything-steps 6600" in train
+    assert "--data.synthetic-seed 2200" in train and "--lr 1e-4" in train
+    assert all("--data.synthetic-seed 2200" in c for c in calls if c.startswith("prerender"))
+    rows = [json.loads(line) for line in (tmp_path / "long.jsonl").read_text().splitlines()]
+    assert rows[-1]["arm"] == "fusion-2" and "fusion-1.safetensors; seeds from 2200" in rows[-1]["recipe"]
+
+
+def test_fusion_2_starts_again_from_pair_1_when_fusion_1_lost(tmp_path):
+    rc, calls = _fusion2(tmp_path, "fusion-1.safetensors=0.22 fusionnet.safetensors=0.21")
+    assert rc == 0
+    train = next(c for c in calls if c.startswith("train"))
+    assert f"--init-from {tmp_path / 'carry' / 'pair-1.safetensors'}" in train and "--init-decoder" in train
+    assert "--everything-steps 5520" in train and "--data.synthetic-seed 2200" in train
+
+
+def test_fusion_2_needs_the_records_rule_l1_compares(tmp_path):
+    rc, calls = _fusion2(tmp_path, "", baseline=False)  # v3-fusion was never scored
+    assert rc == 2 and not any(c.startswith("train") for c in calls)
