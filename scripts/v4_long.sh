@@ -24,7 +24,8 @@
 # Environment: V4L_ROOT (runs/v4-long), V4L_RESULTS (benchmarks/results/v4_long.jsonl), V4L_CARRY (campaign/v4),
 # V4L_TRAIN_CORES (taskset list, "0,1"; "none": not pinned), V4L_RANKS (2: torchrun processes, one thread each,
 # sharing the global batch), V4L_RENDER_CORES ("0 1"; "none": no prerender), V4L_LEGS (only these legs), V4_ROOT (runs/v4: where the validation set is), V4_AMP (auto), V4L_STEPS_SCALE (1; smoke test 0.01), V4L_SCENES (200),
-# V4L_FRAMES (120), VIDEOMVS, PYTHON.
+# V4L_FRAMES (120), V4L_CACHE_FRAMES (0: frames kept in memory per scene and data worker, besides the frame cache on
+# disk; fusion-1 began with 256, and 200 scenes × 256 frames grew each worker to 10.6 GB by step 5,600), VIDEOMVS, PYTHON.
 set -euo pipefail
 export OMP_NUM_THREADS=1 NUMBA_NUM_THREADS=1  # one thread per process: training, prerender and evaluation
 
@@ -74,7 +75,7 @@ scaled() { local out=() a; for a in "$@"; do if [[ $a == @* ]]; then out+=("$(st
 recorded() { v4_recorded "$RESULTS" "$1" "$SCALE"; }
 
 DATA=(--data.world mix --data.rooms-fraction 0.75 --data.synthetic-train "${V4L_SCENES:-200}"
-      --data.synthetic-frames "${V4L_FRAMES:-120}" --data.synthetic-fps 10 --data.cache-frames 256 --data.workers 1
+      --data.synthetic-frames "${V4L_FRAMES:-120}" --data.synthetic-fps 10 --data.cache-frames "${V4L_CACHE_FRAMES:-0}" --data.workers 1
       --data.frame-cache "$ROOT/frames" --data.live-scenes 16 --data.val-split "$VAL_ROOT/val/val.txt" --data.val-samples 48)
 COMMON=(--preset small --threads 1 --amp "${V4_AMP:-auto}" --arch.backbone efficientnet-lite0 --cost-loss-weight 1.0
         --preview-every 0 --no-progress --seed 0 --ckpt-every 50 --keep-checkpoints 2)

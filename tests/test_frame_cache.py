@@ -183,3 +183,25 @@ def test_without_a_limit_a_source_owns_its_scene(monkeypatch) -> None:
     a = SyntheticSource(_config(seed=5), cache_frames=0)
     a.frame(0)
     assert a._scene is not None and len(SyntheticSource._live) == 0  # nothing keeps it alive after the source
+
+
+def test_the_in_memory_cache_holds_at_most_cache_frames_frames_over_all_sources(monkeypatch) -> None:
+    monkeypatch.setattr(SyntheticSource, "_frames", type(SyntheticSource._frames)())
+    a, b = SyntheticSource(_config(), cache_frames=2), SyntheticSource(_config(seed=4), cache_frames=2)
+    renders = []
+    for source in (a, b):
+        render = source._render
+        monkeypatch.setattr(source, "_render", lambda i, render=render, source=source: renders.append(
+            (source.config.seed, i)) or render(i))
+    a_image = a.frame(0)[0]
+    a.frame(1)
+    b_image = b.frame(0)[0]  # a third frame: the least recent, a's frame 0, is dropped (a limit per source kept it)
+    assert len(SyntheticSource._frames) == 2 and not np.array_equal(a_image, b_image)
+    assert np.array_equal(a.frame(1)[0], SyntheticSource(_config(), cache_frames=0).frame(1)[0])
+    assert renders == [(3, 0), (3, 1), (4, 0)]  # frame 1 of a came from memory
+    assert np.array_equal(a.frame(0)[0], a_image) and renders[-1] == (3, 0)  # rendered again
+    import pickle
+
+    c = SyntheticSource(_config(seed=4), cache_frames=2)
+    copy = pickle.loads(pickle.dumps(c))  # a copy (as in a spawned data worker) has its own key
+    assert copy._token not in (b._token, c._token) and np.array_equal(copy.frame(0)[0], b_image)

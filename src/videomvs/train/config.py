@@ -84,7 +84,9 @@ class DataConfig:
     """World options of the synthetic scenes (videomvs.synthetic.SyntheticConfig, docs/synthetic.md "World
     options"; rooms-only ones are skipped in procedural scenes of --data.world mix). Default: none."""
     cache_frames: int = 2048
-    """Rendered synthetic frames kept in memory per data worker (least recently used are dropped)."""
+    """Rendered synthetic frames kept in memory per process (each data worker), over all scenes together (least
+    recently used are dropped; about 0.57 MB a frame at 320x256). With --data.frame-cache the frames are on disk
+    anyway, and a small value (or 0) saves memory."""
     frame_cache: Optional[str] = None
     """Folder of rendered synthetic frames on disk, shared by runs, resumes and data workers: a frame is rendered
     once, written there and read back afterwards (same bytes, so training is unchanged). Keyed by each scene's

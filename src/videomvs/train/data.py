@@ -30,6 +30,7 @@ per-epoch permutation (seeded by ``[seed, epoch]``), split between the processes
 
 from __future__ import annotations
 
+import itertools
 import math
 import os
 from collections import OrderedDict
@@ -123,7 +124,8 @@ class SceneFolderSource:
 
 
 class SyntheticSource:
-    """A synthetic scene (``videomvs.synthetic``) rendered on demand; frames are cached (LRU, ``cache_frames``).
+    """A synthetic scene (``videomvs.synthetic``) rendered on demand; frames are cached in memory (LRU, at most
+    ``cache_frames`` frames per process over all sources together).
 
     Only the poses and intrinsics are kept after construction: the scene object (meshes, textures: about 0.1 GB for
     a rooms scene) is built again, in each process, when a frame is first rendered there, so a process that only
@@ -134,7 +136,8 @@ class SyntheticSource:
 
     Args:
         config: a :class:`videomvs.synthetic.SyntheticConfig`.
-        cache_frames: rendered frames kept in memory (0: no cache).
+        cache_frames: frames kept in memory by the process, over all sources together (0: this source caches
+            none). A frame is about 0.57 MB at 320x256; a limit per source would grow with the number of scenes.
         frame_cache: a folder of rendered frames on disk (:mod:`videomvs.train.frame_cache`) read before rendering
             and written after it (None: none).
     """
@@ -142,6 +145,9 @@ class SyntheticSource:
     max_live_scenes: ClassVar[int] = 0
     """Scene objects kept alive per process (``--data.live-scenes``; 0: all)."""
     _live: ClassVar[OrderedDict[int, "SyntheticSource"]] = OrderedDict()
+    _frames: ClassVar[OrderedDict[tuple[int, int], tuple[np.ndarray, np.ndarray]]] = OrderedDict()
+    """The process's in-memory frames of all sources, keyed by (source token, frame index); least recent first."""
+    _tokens: ClassVar[itertools.count] = itertools.count()
 
     def __init__(self, config, *, cache_frames: int = 2048,
                  frame_cache: str | os.PathLike | None = None) -> None:  # config: SyntheticConfig
@@ -165,7 +171,7 @@ class SyntheticSource:
         self.world_T_cam, self.K_33 = cameras
         self.image_size = (int(config.width), int(config.height))
         self.cache_frames = int(cache_frames)
-        self._cache: OrderedDict[int, tuple[np.ndarray, np.ndarray]] = OrderedDict()
+        self._token = next(SyntheticSource._tokens)
 
     def __len__(self) -> int:
         return len(self.world_T_cam)
@@ -173,23 +179,27 @@ class SyntheticSource:
     def __getstate__(self) -> dict:
         state = dict(self.__dict__)
         state["_scene"] = None
-        state["_cache"] = OrderedDict()
         return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._token = next(SyntheticSource._tokens)  # a copy in another process: its own key in that process
 
     def frame(self, i: int) -> tuple[np.ndarray, np.ndarray]:
         """Frame ``i``: (H, W, 3) uint8 RGB and (H, W) float32 depth in metres."""
-        if i in self._cache:
-            self._cache.move_to_end(i)
-            return self._cache[i]
+        key, frames = (self._token, i), SyntheticSource._frames
+        if key in frames:
+            frames.move_to_end(key)
+            return frames[key]
         out = self._disk.load(i) if self._disk is not None else None
         if out is None:
             out = self._render(i)
             if self._disk is not None:
                 self._disk.store(i, *out)
         if self.cache_frames > 0:
-            self._cache[i] = out
-            while len(self._cache) > self.cache_frames:
-                self._cache.popitem(last=False)
+            frames[key] = out
+            while len(frames) > self.cache_frames:
+                frames.popitem(last=False)
         return out
 
     def cached_on_disk(self, i: int) -> bool:
