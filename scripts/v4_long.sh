@@ -63,6 +63,9 @@ declare -A LEG_ARGS=(
 )
 FUSION2_CONTINUE="--stages everything cell_finetune --bn-recalibration-batches 20 --lr 1e-4 --lr-schedule cosine --warmup-steps @50 --finetune-lr 2.5e-5 --everything-steps @6600 --cell-finetune-steps @1650 --val-every @500"
 LEG_ORDER="pair-1 fusion-1 fusion-2"
+# held legs run only when V4L_LEGS names them: fusion-2 waits for the diagnosis of fusion-1 (TRAINING.md, "The long
+# runs so far"), which may rewrite it before it runs
+HELD_LEGS="fusion-2"
 
 log() { echo "[v4-long $(date +%H:%M:%S)] $*"; }
 wanted() { [ -z "${V4L_LEGS:-}" ] || [[ " $V4L_LEGS " == *" $1 "* ]]; }
@@ -140,6 +143,9 @@ run_legs() {
   scripts/v4_campaign.sh val  # the validation set (rendered only when missing)
   for leg in $LEG_ORDER; do
     wanted "$leg" || continue
+    if [[ " $HELD_LEGS " == *" $leg "* ]] && [[ " ${V4L_LEGS:-} " != *" $leg "* ]]; then
+      log "$leg: held (TRAINING.md, 'The long runs so far'); V4L_LEGS=$leg runs it"; continue
+    fi
     if recorded "$leg"; then log "$leg: recorded in $RESULTS, skipped"; continue; fi
     resolve_leg "$leg"
     train_leg "$leg"

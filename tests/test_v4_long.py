@@ -101,7 +101,9 @@ def _fusion2(tmp_path: Path, scores: str, baseline: bool = True) -> tuple[int, l
     if baseline:
         assert _run(tmp_path, tmp_path / "s1", what="baseline", FAKE_SCORES=scores)[0] == 0
     assert _run(tmp_path, tmp_path / "s1", V4L_LEGS="pair-1 fusion-1", FAKE_SCORES=scores)[0] == 0
-    return _run(tmp_path, tmp_path / "s2", V4L_RENDER_CORES="0", FAKE_SCORES=scores)
+    held = _run(tmp_path, tmp_path / "s2", FAKE_SCORES=scores)[1]  # held: runs only when named
+    assert not any(c.startswith(("train", "prerender")) for c in held)
+    return _run(tmp_path, tmp_path / "s2", V4L_RENDER_CORES="0", FAKE_SCORES=scores, V4L_LEGS="fusion-2")
 
 
 def test_fusion_2_continues_fusion_1_when_rule_l1_carries_it(tmp_path):
