@@ -26,10 +26,8 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import subprocess
 import sys
-import tempfile
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
@@ -103,14 +101,6 @@ def markdown(decision: dict, reliance: dict[str, float]) -> str:
     return "\n".join(lines)
 
 
-def _write_atomic(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    with os.fdopen(fd, "w", encoding="utf-8") as f:
-        f.write(text)
-    os.replace(tmp, path)
-
-
 def main(argv: list[str] | None = None) -> int:
     """Command line (see the module docstring)."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -139,6 +129,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from pose_scale import measure
     from videomvs.data.scene import load_scene
+    from videomvs.io_utils import write_text_atomic
 
     torch.set_num_threads(args.threads)
     reliance = {}
@@ -146,7 +137,7 @@ def main(argv: list[str] | None = None) -> int:
         path = args.out / f"pose_scale-{name.replace(' ', '-')}.json"
         if not path.is_file():
             result = measure(load_scene(args.hololens), weights, None, args.reliance_frames)
-            _write_atomic(path, json.dumps(result, indent=1) + "\n")
+            write_text_atomic(path, json.dumps(result, indent=1) + "\n")
         reliance[name] = float(json.loads(path.read_text(encoding="utf-8"))["reliance"])
     decision = decide(scenes, reliance, args.fusion.stat().st_size / 1e6)
     md = markdown(decision, reliance)
@@ -154,8 +145,8 @@ def main(argv: list[str] | None = None) -> int:
     record = {"weights": {k: str(v) for k, v in sets.items()}, "reliance_hololens": reliance,
               "reliance_frames": args.reliance_frames, **decision,
               "scenes": {s: {row: r["model"] for row, r in res.items()} for s, res in scenes.items()}}
-    _write_atomic(args.record, json.dumps(record, indent=1) + "\n")
-    _write_atomic(args.out / "decision.md", md + "\n")
+    write_text_atomic(args.record, json.dumps(record, indent=1) + "\n")
+    write_text_atomic(args.out / "decision.md", md + "\n")
     print(f"wrote {args.record} and {args.out / 'decision.md'}")
     return 0
 
