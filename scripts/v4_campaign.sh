@@ -66,7 +66,6 @@ declare -A FUSION_ARMS=(
 )
 FUSION_ORDER="fusion-v3-stages fusion-paper-stages"
 
-steps() { "$PY" -c "import sys; print(max(1, round(float(sys.argv[1]) * float(sys.argv[2]))))" "$1" "$SCALE"; }
 wanted() { [ -z "${V4_ARMS:-}" ] || [[ " $V4_ARMS " == *" $1 "* ]]; }
 log() { echo "[v4 $(date +%H:%M:%S)] $*"; }
 # recorded ARM: the arm has a line in $RESULTS for this step scale

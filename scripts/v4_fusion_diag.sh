@@ -24,8 +24,6 @@ VM=${VIDEOMVS:-.venv/bin/videomvs}
 PY=${PYTHON:-.venv/bin/python}
 # shellcheck source=scripts/v4_lib.sh
 source "$(dirname "${BASH_SOURCE[0]}")/v4_lib.sh"
-on() { if [ "$1" = none ]; then echo env; else echo "taskset -c $1"; fi; }  # the prefix that pins to core $1
-steps() { "$PY" -c "import sys; print(max(1, round(float(sys.argv[1]) * float(sys.argv[2]))))" "$1" "$SCALE"; }
 WIDE="--data.scale-range 0.5 2.0 --data.scale-range-narrow None"
 declare -A ARM_DATA=( [f-control]=$WIDE [f-noscale]="" [f-lowlr]=$WIDE )
 declare -A ARM_LR=( [f-control]=2e-4 [f-noscale]=2e-4 [f-lowlr]=5e-5 )  # the rate of all three stages
@@ -56,10 +54,9 @@ read -r one two <<< "${V4D_ARMS:-f-control f-lowlr}"
 read -r core1 core2 <<< "${V4D_CORES:-0 1}"
 mkdir -p "$(dirname "$ROOT")"
 if [ "${V4D_RENDER:-1}" = 1 ]; then
-  pids=()
+  pids=() cores=("$core1" "$core2")
   for k in 0 1; do
-    core=$core1; [ "$k" = 1 ] && core=$core2
-    $(on "$core") "$VM" prerender "${DATA[@]}" --part "$k" --parts 2 --no-progress &
+    $(on "${cores[$k]}") "$VM" prerender "${DATA[@]}" --part "$k" --parts 2 --no-progress &
     pids+=($!)
   done
   for p in "${pids[@]}"; do wait "$p"; done

@@ -1,6 +1,12 @@
 # Functions shared by scripts/v4_campaign.sh (the ablation) and scripts/v4_long.sh (the long runs); sourced, with
 # PY (the interpreter) and VM (the videomvs CLI) set.
 
+# steps N: N × $SCALE (the scripts' step scale), rounded, at least 1
+steps() { "$PY" -c "import sys; print(max(1, round(float(sys.argv[1]) * float(sys.argv[2]))))" "$1" "$SCALE"; }
+
+# on CORE: the command prefix that pins a process to CORE (none: not pinned); exec'd, so $! is the process itself
+on() { if [ "$1" = none ]; then echo env; else echo "taskset -c $1"; fi; }
+
 # v4_recorded RESULTS ARM SCALE: whether ARM has a line in the results file RESULTS for this step scale
 v4_recorded() {
   [ -f "$1" ] && "$PY" - "$1" "$2" "$3" <<'PYEOF'

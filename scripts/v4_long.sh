@@ -24,8 +24,8 @@
 # Environment: V4L_ROOT (runs/v4-long), V4L_RESULTS (benchmarks/results/v4_long.jsonl), V4L_CARRY (campaign/v4),
 # V4L_TRAIN_CORES (taskset list, "0,1"; "none": not pinned), V4L_RANKS (2: torchrun processes, one thread each,
 # sharing the global batch), V4L_RENDER_CORES ("0 1"; "none": no prerender), V4L_LEGS (only these legs), V4_ROOT (runs/v4: where the validation set is), V4_AMP (auto), V4L_STEPS_SCALE (1; smoke test 0.01), V4L_SCENES (200),
-# V4L_FRAMES (120), V4L_CACHE_FRAMES (0: frames kept in memory per scene and data worker, besides the frame cache on
-# disk; fusion-1 began with 256, and 200 scenes × 256 frames grew each worker to 10.6 GB by step 5,600), VIDEOMVS, PYTHON.
+# V4L_FRAMES (120), V4L_CACHE_FRAMES (0: frames kept in memory by each data worker, besides the frame cache on disk;
+# fusion-1 began with 256, which then counted per scene: 200 scenes × 256 frames grew each worker to 10.6 GB), VIDEOMVS, PYTHON.
 set -euo pipefail
 export OMP_NUM_THREADS=1 NUMBA_NUM_THREADS=1  # one thread per process: training, prerender and evaluation
 
@@ -69,9 +69,6 @@ HELD_LEGS="fusion-2"
 
 log() { echo "[v4-long $(date +%H:%M:%S)] $*"; }
 wanted() { [ -z "${V4L_LEGS:-}" ] || [[ " $V4L_LEGS " == *" $1 "* ]]; }
-steps() { "$PY" -c "import sys; print(max(1, round(float(sys.argv[1]) * float(sys.argv[2]))))" "$1" "$SCALE"; }
-# on CORE: the command prefix that pins a process to CORE (none: not pinned); exec'd, so $! is the process itself
-on() { if [ "$1" = none ]; then echo env; else echo "taskset -c $1"; fi; }
 # scaled ARGS...: the arguments with every @N replaced by N × V4L_STEPS_SCALE
 scaled() { local out=() a; for a in "$@"; do if [[ $a == @* ]]; then out+=("$(steps "${a#@}")"); else out+=("$a"); fi; done
            echo "${out[@]}"; }
@@ -104,12 +101,13 @@ train_leg() {
   else rm -rf "$run"; log "$leg: starting from ${LEG_INIT[$leg]}"; fi
   [ -n "$WORLD_OPTIONS" ] && opts=(--data.synthetic-options $WORLD_OPTIONS)
   [ -n "$DATA_EXTRA" ] && opts+=($DATA_EXTRA)
+  opts+=(--data.synthetic-seed "${LEG_SEED[$leg]}")
   if [ "$RENDER_CORES" != none ]; then
     local cores=($RENDER_CORES) pids=() k
     log "$leg: rendering the frames on core(s) $RENDER_CORES"
     for k in "${!cores[@]}"; do
       $(on "${cores[$k]}") "$PY" benchmarks/v4_record.py --timed "$run" prerender -- "$VM" prerender "${DATA[@]}" \
-        "${opts[@]}" --data.synthetic-seed "${LEG_SEED[$leg]}" --part "$k" --parts "${#cores[@]}" --no-progress &
+        "${opts[@]}" --part "$k" --parts "${#cores[@]}" --no-progress &
       pids+=($!)
     done
     for k in "${pids[@]}"; do wait "$k" || { log "$leg: prerender failed"; return 1; }; done
@@ -120,7 +118,6 @@ train_leg() {
   # shellcheck disable=SC2046
   $(on "$TRAIN_CORES") "$PY" benchmarks/v4_record.py --timed "$run" train -- \
     "${launch[@]}" train "${LEG_NET[$leg]}" "${COMMON[@]}" --init-from "${LEG_INIT[$leg]}" "${DATA[@]}" "${opts[@]}" \
-    --data.synthetic-seed "${LEG_SEED[$leg]}" \
     --batch-size $((LEG_BATCH[$leg] / RANKS)) $(scaled ${LEG_ARGS[$leg]}) --out "$run" "${resume[@]}" || rc=$?
   [ "$rc" = 0 ] || { log "$leg: training stopped with status $rc (resume: run this script again)"; return "$rc"; }
   local wall
