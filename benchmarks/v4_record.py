@@ -3,6 +3,7 @@
     .venv/bin/python benchmarks/v4_record.py ROOT ARM STEPS_SCALE RECIPE >> benchmarks/results/v4_ablation.jsonl
     .venv/bin/python benchmarks/v4_record.py --table benchmarks/results/v4_ablation.jsonl
     .venv/bin/python benchmarks/v4_record.py --timed RUN ROLE -- COMMAND...     (scripts/v4_long.sh)
+    .venv/bin/python benchmarks/v4_record.py --polled POLL_LOG RUN              (scripts/v4_long.sh)
 
 A session's machine is new each time and ``runs/`` does not survive it, so what an arm measured is kept as one JSON
 line in a tracked file: the validation metrics of its exported weights (``ROOT/eval/ARM/suite/*/table1.csv``,
@@ -17,6 +18,12 @@ SIGTERM/SIGINT to it, and appends one line to ``RUN/chunks.jsonl``: the role, th
 before and after, the wall time, the CPU time of the command and its reaped children (user + system), its exit
 status and the CPU. A record of a run that has chunks carries them, so the campaign's CPU-hours per chunk are kept
 in the tracked results file.
+
+``--polled POLL_LOG RUN`` prints the chunk record (role ``arm``) of a training process that ran without ``--timed``
+(an arm of ``scripts/v4_fusion_diag.sh`` that a leg continues), from a log that sampled ``ps`` every few seconds:
+each line is a Unix time, then ``PID:PPID:CPU_SECONDS:LAST_ARGUMENT`` per process; the processes whose last
+argument is RUN (the training command's ``--out``; its data workers have the same command line) are the run's, and
+its CPU time is the largest sum over one sample (so it is short by at most one sampling interval).
 """
 
 from __future__ import annotations
@@ -96,6 +103,42 @@ def timed(run: Path, role: str, command: list[str]) -> int:
     return rc
 
 
+def polled(poll_log: Path, run: Path) -> dict:
+    """The chunk record of RUN's training from a ``ps`` sampling log (see the module docstring)."""
+    from videomvs.cpu import cpu_capabilities
+
+    want, samples = os.path.normpath(run), []
+    for n, line in enumerate(poll_log.read_text(encoding="utf-8").splitlines(), 1):
+        fields = line.split()
+        if not fields:
+            continue
+        try:
+            mine = [int(e[2]) for e in (f.split(":", 3) for f in fields[1:]) if os.path.normpath(e[3]) == want]
+            unix = int(fields[0])
+        except (ValueError, IndexError):
+            _fail(f"{poll_log}:{n}: expected 'UNIX_TIME PID:PPID:CPU_SECONDS:LAST_ARG ...', got {line!r}")
+        if mine:
+            samples.append((unix, sum(mine)))
+    if not samples:
+        _fail(f"{poll_log}: no sample of a process whose last argument is {run}")
+    caps = cpu_capabilities()
+    return {"role": "arm", "started": time_text(samples[0][0]), "start_step": 0, "end_step": newest_step(run),
+            "wall_s": float(samples[-1][0] - samples[0][0]), "cpu_s": float(max(c for _, c in samples)), "rc": 0,
+            "cpu": caps.describe(), "cpu_kind": caps.kind, "amp": _amp(caps),
+            "source": f"{poll_log} (ps samples; CPU time short by at most one interval)"}
+
+
+def _fail(message: str) -> None:
+    print(message, file=sys.stderr)
+    raise SystemExit(2)
+
+
+def time_text(unix: int) -> str:
+    import time
+
+    return time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(unix))
+
+
 def table(path: Path) -> str:
     """The recorded arms as a markdown table."""
     lines = ["| arm | steps scale | abs-rel v3 / all-options world | abs-rel, all 8 scenes | δ<1.25 v3 / all | "
@@ -122,6 +165,9 @@ def _minutes(seconds: float) -> str:
 def main(argv: list[str]) -> int:
     if argv[:1] == ["--timed"] and len(argv) >= 5 and argv[3] == "--":
         return timed(Path(argv[1]), argv[2], argv[4:])
+    if argv[:1] == ["--polled"] and len(argv) == 3:
+        print(json.dumps(polled(Path(argv[1]), Path(argv[2])), sort_keys=True))
+        return 0
     if argv[:1] == ["--table"] and len(argv) == 2:
         if Path(argv[1]).is_file():
             print(table(Path(argv[1])))

@@ -11,7 +11,8 @@
 # 0.5-2.0), f-noscale (the default scale augmentation of v3 and the official pipeline; run on 2026-12-24 at scale
 # 0.5), f-lowlr (f-control at lr 5e-5). All: stages cell_decoder 100, fpn_encoder 100, everything 800 (no
 # cell_finetune), batch 2, lr 2e-4 cosine (f-lowlr: 5e-5). Records go to benchmarks/results/v4_fusion_diag.jsonl.
-# Environment: V4D_ARMS ("f-control f-lowlr"), V4D_ROOT (runs/v4-diag), V4D_STEPS_SCALE (1), V4D_CORES ("0 1": the
+# Environment: V4D_ARMS ("f-control f-lowlr"), V4D_ROOT (runs/v4-diag; V4D_ROOT/xS at a step scale S other than 1),
+# V4D_STEPS_SCALE (1), V4D_CORES ("0 1": the
 # two arms' cores; "none none": not pinned), V4D_VAL (runs/v4/val: the validation set), V4D_FRAMES
 # (runs/v4-long/frames: the frame cache), V4D_RENDER (1; 0: no prerender), VIDEOMVS, PYTHON.
 set -euo pipefail
@@ -19,6 +20,7 @@ export OMP_NUM_THREADS=1 NUMBA_NUM_THREADS=1
 ROOT=${V4D_ROOT:-runs/v4-diag}
 RESULTS=${V4D_RESULTS:-benchmarks/results/v4_fusion_diag.jsonl}
 SCALE=${V4D_STEPS_SCALE:-1}
+[ "$SCALE" = 1 ] || ROOT=$ROOT/x$SCALE  # a run at another step scale never resumes or reuses a full one's folders
 VAL=${V4D_VAL:-runs/v4/val}
 VM=${VIDEOMVS:-.venv/bin/videomvs}
 PY=${PYTHON:-.venv/bin/python}

@@ -51,3 +51,24 @@ if leg not in score or ref not in score:
 print("yes" if score[leg] < score[ref] else "no")
 PYEOF
 }
+
+# v4_diag_winner DIAG LONG SCALE: prints "ARM BEATS": ARM is the winner of the full-length diagnosis arms in DIAG
+# (f-lowlr if its abs-rel over the 8 validation scenes is more than 2 % below f-control's, else f-control), BEATS is
+# yes when ARM's abs-rel is lower than v3-fusion's in LONG (at step scale SCALE), no otherwise; exit status 2 when a
+# record is missing
+v4_diag_winner() {
+  "$PY" - "$1" "$2" "$3" <<'PYEOF'
+import json, sys
+def scores(path, scale):
+    try:
+        rows = [json.loads(line) for line in open(path, encoding="utf-8") if line.strip()]
+    except FileNotFoundError:
+        rows = []
+    return {r["arm"]: r["metrics"]["all"]["abs_rel"] for r in rows if float(r["steps_scale"]) == scale}
+diag, long = scores(sys.argv[1], 1.0), scores(sys.argv[2], float(sys.argv[3]))
+if not {"f-control", "f-lowlr"} <= diag.keys() or "v3-fusion" not in long:
+    sys.exit(2)
+win = "f-lowlr" if diag["f-lowlr"] < 0.98 * diag["f-control"] else "f-control"
+print(win, "yes" if diag[win] < long["v3-fusion"] else "no")
+PYEOF
+}

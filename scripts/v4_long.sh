@@ -23,7 +23,8 @@
 #
 # Environment: V4L_ROOT (runs/v4-long), V4L_RESULTS (benchmarks/results/v4_long.jsonl), V4L_CARRY (campaign/v4),
 # V4L_TRAIN_CORES (taskset list, "0,1"; "none": not pinned), V4L_RANKS (2: torchrun processes, one thread each,
-# sharing the global batch), V4L_RENDER_CORES ("0 1"; "none": no prerender), V4L_LEGS (only these legs), V4_ROOT (runs/v4: where the validation set is), V4_AMP (auto), V4L_STEPS_SCALE (1; smoke test 0.01), V4L_SCENES (200),
+# sharing the global batch), V4L_RENDER_CORES ("0 1"; "none": no prerender), V4L_LEGS (only these legs), V4L_HELD (legs run only when V4L_LEGS names them), V4L_DIAG_ROOT (runs/v4-diag),
+# V4L_DIAG_RESULTS (benchmarks/results/v4_fusion_diag.jsonl), V4_ROOT (runs/v4: where the validation set is), V4_AMP (auto), V4L_STEPS_SCALE (1; smoke test 0.01), V4L_SCENES (200),
 # V4L_FRAMES (120), V4L_CACHE_FRAMES (0: frames kept in memory by each data worker, besides the frame cache on disk;
 # fusion-1 began with 256, which then counted per scene: 200 scenes × 256 frames grew each worker to 10.6 GB), VIDEOMVS, PYTHON.
 set -euo pipefail
@@ -50,22 +51,31 @@ DATA_EXTRA="--data.scale-range 0.5 2.0 --data.scale-range-narrow None"
 # legs: name -> network, initial weights, training arguments (steps are multiplied by V4L_STEPS_SCALE)
 # fusion-1 (written on 2026-12-24 before it ran, from pair-1's measured throughput): v3's stage proportions (rule 3)
 # at 8,000 steps, starting from the carried pair-1 network (rule L1 decides whether that or v3's pair network).
-# fusion-2 (written on 2026-12-24 before it ran, from fusion-1's measured throughput): rule L1 picks its start when
-# it begins (resolve_leg): from fusion-1's carry, the stages everything and cell_finetune at half of fusion-1's
-# rates, if fusion-1 beat v3-fusion; otherwise fusion-1's start and recipe again. 200 new scenes (seeds 2200-2399).
+# fusion-2 (rewritten in the third session of 2026-12-24, before the diagnosis' arms f-control and f-lowlr had a
+# result; TRAINING.md, "fusion-2, rewritten from the diagnosis"): resolve_leg takes the winner W of those arms (the
+# lower abs-rel over the 8 validation scenes; within 2 %, f-control). If W beats v3-fusion (rule L1), W's last
+# checkpoint is carried and fusion-2 continues it with one long everything stage at W's continuation rate, and W's
+# polled CPU time joins the leg's chunks; otherwise fusion-2 starts from pair-1 with W's recipe and a long
+# everything stage. The same 200 scenes as fusion-1 (seeds 2000-2199; their frames are on disk).
 declare -A LEG_NET=( [pair-1]=pair [fusion-1]=fusion [fusion-2]=fusion )
 declare -A LEG_INIT=( [pair-1]=src/videomvs/weights/pairnet.safetensors [fusion-1]="$CARRY/pair-1.safetensors" )
 declare -A LEG_BATCH=( [pair-1]=8 [fusion-1]=2 [fusion-2]=2 )  # the global batch; each of the $RANKS processes takes a share
-declare -A LEG_SEED=( [pair-1]=2000 [fusion-1]=2000 [fusion-2]=2200 )  # the first training scene's seed
+declare -A LEG_SEED=( [pair-1]=2000 [fusion-1]=2000 [fusion-2]=2000 )  # the first training scene's seed
 declare -A LEG_ARGS=(
   [pair-1]="--freeze-backbone-steps 0 --lr 2e-4 --lr-schedule cosine --warmup-steps @50 --steps @2000 --val-every @250 --bn-recalibration-batches 10"
   [fusion-1]="--init-decoder --bn-recalibration-batches 20 --lr 2e-4 --lr-schedule cosine --warmup-steps @50 --finetune-lr 5e-5 --cell-decoder-steps @550 --fpn-encoder-steps @550 --everything-steps @5520 --cell-finetune-steps @1380 --val-every @500"
 )
-FUSION2_CONTINUE="--stages everything cell_finetune --bn-recalibration-batches 20 --lr 1e-4 --lr-schedule cosine --warmup-steps @50 --finetune-lr 2.5e-5 --everything-steps @6600 --cell-finetune-steps @1650 --val-every @500"
+DIAG_ROOT=${V4L_DIAG_ROOT:-runs/v4-diag}  # scripts/v4_fusion_diag.sh's runs and records (its full-length arms)
+DIAG_RESULTS=${V4L_DIAG_RESULTS:-benchmarks/results/v4_fusion_diag.jsonl}
+declare -A DIAG_RATE=( [f-control]=2e-4 [f-lowlr]=5e-5 )      # the arm's rate (all stages)
+declare -A CONTINUE_RATE=( [f-control]=1e-4 [f-lowlr]=5e-5 )  # fusion-2's rate when it continues the arm
+FUSION2_CONTINUE="--stages everything --bn-recalibration-batches 20 --lr-schedule cosine --warmup-steps @50 --everything-steps @5500 --val-every @500"
+FUSION2_RESTART="--init-decoder --stages cell_decoder fpn_encoder everything --bn-recalibration-batches 20 --lr-schedule cosine --warmup-steps @50 --cell-decoder-steps @100 --fpn-encoder-steps @100 --everything-steps @5300 --val-every @500"
+PRE_CHUNK=""  # a diagnosis arm whose polled CPU time is the first chunk of the leg (resolve_leg)
 LEG_ORDER="pair-1 fusion-1 fusion-2"
-# held legs run only when V4L_LEGS names them: fusion-2 waits for the diagnosis of fusion-1 (TRAINING.md, "The long
-# runs so far"), which may rewrite it before it runs
-HELD_LEGS="fusion-2"
+# held legs (V4L_HELD, none) run only when V4L_LEGS names them; fusion-2 was held until the diagnosis of fusion-1
+# rewrote it, and now waits by itself for the records it is resolved from
+HELD_LEGS=${V4L_HELD:-}
 
 log() { echo "[v4-long $(date +%H:%M:%S)] $*"; }
 wanted() { [ -z "${V4L_LEGS:-}" ] || [[ " $V4L_LEGS " == *" $1 "* ]]; }
@@ -83,11 +93,21 @@ COMMON=(--preset small --threads 1 --amp "${V4_AMP:-auto}" --arch.backbone effic
 # resolve_leg LEG: the start and arguments of a leg that rule L1 decides when it begins (fusion-2)
 resolve_leg() {
   [ "$1" = fusion-2 ] || return 0
-  local beats
-  beats=$(v4_beats "$RESULTS" fusion-1 v3-fusion "$SCALE") || { log "fusion-2: rule L1 needs the records of fusion-1 and v3-fusion (run: $0 baseline)"; return 2; }
-  if [ "$beats" = yes ]; then LEG_INIT[fusion-2]="$CARRY/fusion-1.safetensors" LEG_ARGS[fusion-2]=$FUSION2_CONTINUE
-  else LEG_INIT[fusion-2]=${LEG_INIT[fusion-1]} LEG_ARGS[fusion-2]=${LEG_ARGS[fusion-1]}; fi
-  log "fusion-2: rule L1 (fusion-1 beat v3-fusion: $beats): from ${LEG_INIT[fusion-2]}"
+  local out win beats
+  out=$(v4_diag_winner "$DIAG_RESULTS" "$RESULTS" "$SCALE") || {
+    log "fusion-2: needs the full-length records of f-control and f-lowlr (scripts/v4_fusion_diag.sh) and of v3-fusion ($0 baseline)"; return 2; }
+  read -r win beats <<< "$out"
+  if [ "$beats" = yes ]; then
+    LEG_INIT[fusion-2]="$CARRY/$win.safetensors" LEG_ARGS[fusion-2]="$FUSION2_CONTINUE --lr ${CONTINUE_RATE[$win]}"
+    if [ ! -f "${LEG_INIT[fusion-2]}" ]; then
+      [ -d "$DIAG_ROOT/$win/checkpoints" ] || { log "fusion-2: neither ${LEG_INIT[fusion-2]} nor $DIAG_ROOT/$win is there"; return 2; }
+      mkdir -p "$CARRY"
+      "$VM" export-weights "$DIAG_ROOT/$win" --checkpoint last --fp16 --out "${LEG_INIT[fusion-2]}" \
+        --note "v4 campaign: diagnosis arm $win, carried by rule L1 (TRAINING.md, 'fusion-2, rewritten from the diagnosis')"
+    fi
+    PRE_CHUNK=$win
+  else LEG_INIT[fusion-2]=${LEG_INIT[fusion-1]} LEG_ARGS[fusion-2]="$FUSION2_RESTART --lr ${DIAG_RATE[$win]}"; fi
+  log "fusion-2: the diagnosis' winner is $win (it beat v3-fusion: $beats): from ${LEG_INIT[fusion-2]}"
 }
 
 # train_leg LEG: render the leg's frames into the frame cache (scene by scene, one process per core of
@@ -98,7 +118,13 @@ train_leg() {
   if [ -f "$run/.done" ]; then log "$leg: trained, skipped"; return 0; fi
   [ -f "${LEG_INIT[$leg]}" ] || { log "$leg: its initial weights ${LEG_INIT[$leg]} are missing"; return 2; }
   if compgen -G "$run/checkpoints/step_*.pt" > /dev/null; then resume=(--resume); log "$leg: resuming";
-  else rm -rf "$run"; log "$leg: starting from ${LEG_INIT[$leg]}"; fi
+  else rm -rf "$run"; log "$leg: starting from ${LEG_INIT[$leg]}"
+    if [ -n "$PRE_CHUNK" ]; then  # the carried arm's training, the first part of the leg's chain (rule L4)
+      mkdir -p "$run"
+      if [ -f "$DIAG_ROOT/cpu.log" ]; then "$PY" benchmarks/v4_record.py --polled "$DIAG_ROOT/cpu.log" "$DIAG_ROOT/$PRE_CHUNK" >> "$run/chunks.jsonl"
+      else log "$leg: $DIAG_ROOT/cpu.log is missing, so $PRE_CHUNK's CPU time is not counted"; fi
+    fi
+  fi
   [ -n "$WORLD_OPTIONS" ] && opts=(--data.synthetic-options $WORLD_OPTIONS)
   [ -n "$DATA_EXTRA" ] && opts+=($DATA_EXTRA)
   opts+=(--data.synthetic-seed "${LEG_SEED[$leg]}")

@@ -42,3 +42,17 @@ def test_record_table_lists_the_recorded_arms(tmp_path):
     out = subprocess.run([sys.executable, str(REPO / "benchmarks" / "v4_record.py"), "--table",
                           str(tmp_path / "results.jsonl")], capture_output=True, text=True, check=True).stdout
     assert "| pair-v3 | 1.0 | 0.2500 / 0.3000 | 0.2700 | 0.600 / 0.500 |" in out and "pair-clutter" in out
+
+
+def test_a_polled_chunk_names_the_bad_line_and_the_missing_run(tmp_path):
+    log, run = tmp_path / "cpu.log", tmp_path / "arm"
+    record = [sys.executable, str(REPO / "benchmarks" / "v4_record.py"), "--polled", str(log), str(run)]
+    log.write_text(f"100 1:0:7:{run}\n160 1:0:40:{run} 2:1:3:{run}\n170 5:0:99:{tmp_path / 'other'}\n")
+    chunk = json.loads(subprocess.run(record, capture_output=True, text=True, check=True).stdout)
+    assert (chunk["role"], chunk["cpu_s"], chunk["wall_s"], chunk["end_step"]) == ("arm", 43.0, 60.0, 0)
+    log.write_text(f"100 1:0:7:{run}\n160 1:0:forty:{run}\n")
+    bad = subprocess.run(record, capture_output=True, text=True)
+    assert bad.returncode == 2 and f"{log}:2: expected" in bad.stderr and "Traceback" not in bad.stderr
+    log.write_text(f"100 5:0:99:{tmp_path / 'other'}\n")
+    missing = subprocess.run(record, capture_output=True, text=True)
+    assert missing.returncode == 2 and f"no sample of a process whose last argument is {run}" in missing.stderr

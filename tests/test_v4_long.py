@@ -96,36 +96,71 @@ def test_real_wants_the_two_legs(tmp_path):
     assert rc == 2 and calls == []
 
 
-def _fusion2(tmp_path: Path, scores: str, baseline: bool = True) -> tuple[int, list[str]]:
-    """pair-1 and fusion-1 (and the v3 baseline) in one session, then fusion-2 in the next; fusion-2's calls."""
+def _diag(tmp_path: Path, control: float, lowlr: float) -> dict[str, str]:
+    """Full-length records of the diagnosis arms, f-lowlr's run folder and a ps sampling log of its training."""
+    diag = tmp_path / "diag"
+    (diag / "f-lowlr" / "checkpoints").mkdir(parents=True)
+    (diag / "f-lowlr" / "checkpoints" / "step_000001000.pt").touch()
+    run = diag / "f-lowlr"
+    (diag / "cpu.log").write_text(f"1000 11:1:100:{run} 12:11:5:{run} 13:1:90:{diag / 'f-control'}\n"
+                                  f"1600 11:1:700:{run} 12:11:30:{run} 13:1:650:{diag / 'f-control'}\n")
+    rows = [{"arm": arm, "steps_scale": scale, "metrics": {"all": {"abs_rel": value}}}
+            for arm, value in (("f-control", control), ("f-lowlr", lowlr)) for scale in (0.5, 1)]
+    (tmp_path / "diag.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    return {"V4L_DIAG_ROOT": str(diag), "V4L_DIAG_RESULTS": str(tmp_path / "diag.jsonl")}
+
+
+def _fusion2(tmp_path: Path, scores: str, diag: dict[str, str], baseline: bool = True) -> tuple[int, list[str]]:
+    """pair-1 (and the v3 baseline) in one session, then fusion-2 in the next; fusion-2's calls."""
     if baseline:
         assert _run(tmp_path, tmp_path / "s1", what="baseline", FAKE_SCORES=scores)[0] == 0
-    assert _run(tmp_path, tmp_path / "s1", V4L_LEGS="pair-1 fusion-1", FAKE_SCORES=scores)[0] == 0
-    held = _run(tmp_path, tmp_path / "s2", FAKE_SCORES=scores)[1]  # held: runs only when named
-    assert not any(c.startswith(("train", "prerender")) for c in held)
-    return _run(tmp_path, tmp_path / "s2", V4L_RENDER_CORES="0", FAKE_SCORES=scores, V4L_LEGS="fusion-2")
+    assert _run(tmp_path, tmp_path / "s1", V4L_LEGS="pair-1", FAKE_SCORES=scores)[0] == 0
+    return _run(tmp_path, tmp_path / "s2", V4L_RENDER_CORES="0", FAKE_SCORES=scores, V4L_LEGS="fusion-2", **diag)
 
 
-def test_fusion_2_continues_fusion_1_when_rule_l1_carries_it(tmp_path):
-    rc, calls = _fusion2(tmp_path, "fusion-1.safetensors=0.20 fusionnet.safetensors=0.21")
+def test_fusion_2_continues_the_winning_diagnosis_arm_when_it_beats_v3_fusion(tmp_path):
+    diag = _diag(tmp_path, control=0.200, lowlr=0.195)  # f-lowlr more than 2 % lower: it wins
+    rc, calls = _fusion2(tmp_path, "fusionnet.safetensors=0.21", diag)
     assert rc == 0
-    train = next(c for c in calls if c.startswith("train"))  # pair-1 and fusion-1 are recorded: only fusion-2 runs
-    assert f"--init-from {tmp_path / 'carry' / 'fusion-1.safetensors'}" in train and "--init-decoder" not in train
-    assert "--stages everything cell_finetune" in train and "--everything-steps 6600" in train
-    assert "--data.synthetic-seed 2200" in train and "--lr 1e-4" in train
-    assert all("--data.synthetic-seed 2200" in c for c in calls if c.startswith("prerender"))
+    carry = tmp_path / "carry" / "f-lowlr.safetensors"
+    export = next(c for c in calls if c.startswith("export-weights"))
+    assert export.startswith(f"export-weights {tmp_path / 'diag' / 'f-lowlr'} --checkpoint last --fp16 --out {carry}")
+    train = next(c for c in calls if c.startswith("train"))
+    assert f"--init-from {carry}" in train and "--init-decoder" not in train
+    assert "--stages everything " in train and "--everything-steps 5500" in train and "--lr 5e-5" in train
+    assert "cell_finetune" not in train and "--data.synthetic-seed 2000" in train
     rows = [json.loads(line) for line in (tmp_path / "long.jsonl").read_text().splitlines()]
-    assert rows[-1]["arm"] == "fusion-2" and "fusion-1.safetensors; seeds from 2200" in rows[-1]["recipe"]
+    assert rows[-1]["arm"] == "fusion-2" and "f-lowlr.safetensors; seeds from 2000" in rows[-1]["recipe"]
+    arm = next(c for c in rows[-1]["chunks"] if c["role"] == "arm")  # the arm's CPU time counts for the leg
+    assert (arm["cpu_s"], arm["wall_s"], arm["end_step"]) == (730.0, 600.0, 1000)
+    assert sorted(c["role"] for c in rows[-1]["chunks"]) == ["arm", "prerender", "train"]
 
 
-def test_fusion_2_starts_again_from_pair_1_when_fusion_1_lost(tmp_path):
-    rc, calls = _fusion2(tmp_path, "fusion-1.safetensors=0.22 fusionnet.safetensors=0.21")
-    assert rc == 0
+def test_fusion_2_starts_from_pair_1_with_the_winners_recipe_when_it_does_not_beat_v3_fusion(tmp_path):
+    diag = _diag(tmp_path, control=0.215, lowlr=0.212)  # within 2 %: f-control wins, and loses to v3-fusion
+    rc, calls = _fusion2(tmp_path, "fusionnet.safetensors=0.21", diag)
+    assert rc == 0 and not any(c.startswith("export-weights") and "diag" in c for c in calls)
     train = next(c for c in calls if c.startswith("train"))
     assert f"--init-from {tmp_path / 'carry' / 'pair-1.safetensors'}" in train and "--init-decoder" in train
-    assert "--everything-steps 5520" in train and "--data.synthetic-seed 2200" in train
+    assert "--stages cell_decoder fpn_encoder everything " in train and "--everything-steps 5300" in train
+    assert "--lr 2e-4" in train
+    rows = [json.loads(line) for line in (tmp_path / "long.jsonl").read_text().splitlines()]
+    assert all(c["role"] != "arm" for c in rows[-1]["chunks"])
 
 
-def test_fusion_2_needs_the_records_rule_l1_compares(tmp_path):
-    rc, calls = _fusion2(tmp_path, "", baseline=False)  # v3-fusion was never scored
+def test_fusion_2_needs_the_records_it_is_resolved_from(tmp_path):
+    diag = _diag(tmp_path, control=0.2, lowlr=0.19)
+    rc, calls = _fusion2(tmp_path, "", diag, baseline=False)  # v3-fusion was never scored
     assert rc == 2 and not any(c.startswith("train") for c in calls)
+    (tmp_path / "diag.jsonl").write_text((tmp_path / "diag.jsonl").read_text().splitlines()[0] + "\n")
+    assert _run(tmp_path, tmp_path / "s1", what="baseline")[0] == 0
+    rc, calls = _run(tmp_path, tmp_path / "s2", V4L_LEGS="fusion-2", **diag)  # only a half-length arm recorded
+    assert rc == 2 and not any(c.startswith("train") for c in calls)
+
+
+def test_a_held_leg_runs_only_when_named(tmp_path):
+    held = "pair-1 fusion-1 fusion-2"
+    rc, calls = _run(tmp_path, tmp_path / "s1", V4L_HELD=held)
+    assert rc == 0 and not any(c.startswith(("train", "prerender")) for c in calls)
+    rc, calls = _run(tmp_path, tmp_path / "s1", V4L_HELD=held, V4L_LEGS="pair-1")
+    assert rc == 0 and any(c.startswith("train pair") for c in calls)
