@@ -69,8 +69,8 @@ DIAG_ROOT=${V4L_DIAG_ROOT:-runs/v4-diag}  # scripts/v4_fusion_diag.sh's runs and
 DIAG_RESULTS=${V4L_DIAG_RESULTS:-benchmarks/results/v4_fusion_diag.jsonl}
 declare -A DIAG_RATE=( [f-control]=2e-4 [f-lowlr]=5e-5 )      # the arm's rate (all stages)
 declare -A CONTINUE_RATE=( [f-control]=1e-4 [f-lowlr]=5e-5 )  # fusion-2's rate when it continues the arm
-FUSION2_CONTINUE="--stages everything --bn-recalibration-batches 20 --lr-schedule cosine --warmup-steps @50 --everything-steps @5500 --val-every @500"
-FUSION2_RESTART="--init-decoder --stages cell_decoder fpn_encoder everything --bn-recalibration-batches 20 --lr-schedule cosine --warmup-steps @50 --cell-decoder-steps @100 --fpn-encoder-steps @100 --everything-steps @5300 --val-every @500"
+FUSION2_CONTINUE="--stages everything --bn-recalibration-batches 20 --lr-schedule cosine --warmup-steps @50 --everything-steps @4500 --val-every @500"
+FUSION2_RESTART="--init-decoder --stages cell_decoder fpn_encoder everything --bn-recalibration-batches 20 --lr-schedule cosine --warmup-steps @50 --cell-decoder-steps @100 --fpn-encoder-steps @100 --everything-steps @4300 --val-every @500"
 PRE_CHUNK=""  # a diagnosis arm whose polled CPU time is the first chunk of the leg (resolve_leg)
 LEG_ORDER="pair-1 fusion-1 fusion-2"
 # held legs (V4L_HELD, none) run only when V4L_LEGS names them; fusion-2 was held until the diagnosis of fusion-1
