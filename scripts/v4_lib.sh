@@ -53,8 +53,10 @@ PYEOF
 }
 
 # v4_diag_winner DIAG LONG SCALE: prints "ARM BEATS": ARM is the winner of the full-length diagnosis arms in DIAG
-# (f-lowlr if its abs-rel over the 8 validation scenes is more than 2 % below f-control's, else f-control), BEATS is
-# yes when ARM's abs-rel is lower than v3-fusion's in LONG (at step scale SCALE), no otherwise; exit status 2 when a
+# (TRAINING.md, "A third cause, and two more arms"): of f-control and f-lowlr, f-lowlr if its abs-rel over the 8
+# validation scenes is more than 2 % below f-control's, else f-control; then the lowest of that one, f-fbn and
+# f-fbn-lowlr, except that an arm with frozen BatchNorm (f-fbn*) within 2 % of a lower one without wins. BEATS is yes
+# when ARM's abs-rel is lower than v3-fusion's in LONG (at step scale SCALE), no otherwise; exit status 2 when a
 # record is missing
 v4_diag_winner() {
   "$PY" - "$1" "$2" "$3" <<'PYEOF'
@@ -66,9 +68,12 @@ def scores(path, scale):
         rows = []
     return {r["arm"]: r["metrics"]["all"]["abs_rel"] for r in rows if float(r["steps_scale"]) == scale}
 diag, long = scores(sys.argv[1], 1.0), scores(sys.argv[2], float(sys.argv[3]))
-if not {"f-control", "f-lowlr"} <= diag.keys() or "v3-fusion" not in long:
+if not {"f-control", "f-lowlr", "f-fbn", "f-fbn-lowlr"} <= diag.keys() or "v3-fusion" not in long:
     sys.exit(2)
 win = "f-lowlr" if diag["f-lowlr"] < 0.98 * diag["f-control"] else "f-control"
+frozen = min(("f-fbn", "f-fbn-lowlr"), key=diag.get)
+if diag[frozen] <= diag[win] / 0.98:
+    win = frozen
 print(win, "yes" if diag[win] < long["v3-fusion"] else "no")
 PYEOF
 }

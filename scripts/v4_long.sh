@@ -51,12 +51,13 @@ DATA_EXTRA="--data.scale-range 0.5 2.0 --data.scale-range-narrow None"
 # legs: name -> network, initial weights, training arguments (steps are multiplied by V4L_STEPS_SCALE)
 # fusion-1 (written on 2026-12-24 before it ran, from pair-1's measured throughput): v3's stage proportions (rule 3)
 # at 8,000 steps, starting from the carried pair-1 network (rule L1 decides whether that or v3's pair network).
-# fusion-2 (rewritten in the third session of 2026-12-24, before the diagnosis' arms f-control and f-lowlr had a
-# result; TRAINING.md, "fusion-2, rewritten from the diagnosis"): resolve_leg takes the winner W of those arms (the
-# lower abs-rel over the 8 validation scenes; within 2 %, f-control). If W beats v3-fusion (rule L1), W's last
+# fusion-2 (rewritten in the third session of 2026-12-24 before the diagnosis' arms had a result; TRAINING.md,
+# "fusion-2, rewritten from the diagnosis" and "A third cause, and two more arms"): resolve_leg takes the winner W of
+# the arms f-control, f-lowlr, f-fbn, f-fbn-lowlr (v4_diag_winner). If W beats v3-fusion (rule L1), W's last
 # checkpoint is carried and fusion-2 continues it with one long everything stage at W's continuation rate, and W's
-# polled CPU time joins the leg's chunks; otherwise fusion-2 starts from pair-1 with W's recipe and a long
-# everything stage. The same 200 scenes as fusion-1 (seeds 2000-2199; their frames are on disk).
+# polled CPU time joins the leg's chunks; otherwise fusion-2 starts from pair-1 with W's recipe. It takes W's
+# --freeze-bn; without it, the global batch is 4 (each rank's BatchNorm sees W's 2 images) for half the steps. The
+# same 200 scenes as fusion-1 (seeds 2000-2199; their frames are on disk).
 declare -A LEG_NET=( [pair-1]=pair [fusion-1]=fusion [fusion-2]=fusion )
 declare -A LEG_INIT=( [pair-1]=src/videomvs/weights/pairnet.safetensors [fusion-1]="$CARRY/pair-1.safetensors" )
 declare -A LEG_BATCH=( [pair-1]=8 [fusion-1]=2 [fusion-2]=2 )  # the global batch; each of the $RANKS processes takes a share
@@ -67,10 +68,10 @@ declare -A LEG_ARGS=(
 )
 DIAG_ROOT=${V4L_DIAG_ROOT:-runs/v4-diag}  # scripts/v4_fusion_diag.sh's runs and records (its full-length arms)
 DIAG_RESULTS=${V4L_DIAG_RESULTS:-benchmarks/results/v4_fusion_diag.jsonl}
-declare -A DIAG_RATE=( [f-control]=2e-4 [f-lowlr]=5e-5 )      # the arm's rate (all stages)
-declare -A CONTINUE_RATE=( [f-control]=1e-4 [f-lowlr]=5e-5 )  # fusion-2's rate when it continues the arm
-FUSION2_CONTINUE="--stages everything --bn-recalibration-batches 20 --lr-schedule cosine --warmup-steps @50 --everything-steps @4500 --val-every @500"
-FUSION2_RESTART="--init-decoder --stages cell_decoder fpn_encoder everything --bn-recalibration-batches 20 --lr-schedule cosine --warmup-steps @50 --cell-decoder-steps @100 --fpn-encoder-steps @100 --everything-steps @4300 --val-every @500"
+declare -A DIAG_RATE=( [f-control]=2e-4 [f-lowlr]=5e-5 [f-fbn]=2e-4 [f-fbn-lowlr]=5e-5 )      # the arm's rate
+declare -A CONTINUE_RATE=( [f-control]=1e-4 [f-lowlr]=5e-5 [f-fbn]=1e-4 [f-fbn-lowlr]=5e-5 )  # continuing it
+FUSION2_CONTINUE="--stages everything --bn-recalibration-batches 20 --lr-schedule cosine --warmup-steps @50 --val-every @500"
+FUSION2_RESTART="--init-decoder --stages cell_decoder fpn_encoder everything --bn-recalibration-batches 20 --lr-schedule cosine --warmup-steps @50 --cell-decoder-steps @100 --fpn-encoder-steps @100 --val-every @500"
 PRE_CHUNK=""  # a diagnosis arm whose polled CPU time is the first chunk of the leg (resolve_leg)
 LEG_ORDER="pair-1 fusion-1 fusion-2"
 # held legs (V4L_HELD, none) run only when V4L_LEGS names them; fusion-2 was held until the diagnosis of fusion-1
@@ -97,8 +98,12 @@ resolve_leg() {
   out=$(v4_diag_winner "$DIAG_RESULTS" "$RESULTS" "$SCALE") || {
     log "fusion-2: needs the full-length records of f-control and f-lowlr (scripts/v4_fusion_diag.sh) and of v3-fusion ($0 baseline)"; return 2; }
   read -r win beats <<< "$out"
+  # with frozen BatchNorm two ranks of batch 1 compute what the arm did; without, each rank takes the arm's 2 images
+  local frozen="" everything=@3500
+  if [[ $win == f-fbn* ]]; then frozen=--freeze-bn; else LEG_BATCH[fusion-2]=4 everything=@1750; fi
   if [ "$beats" = yes ]; then
-    LEG_INIT[fusion-2]="$CARRY/$win.safetensors" LEG_ARGS[fusion-2]="$FUSION2_CONTINUE --lr ${CONTINUE_RATE[$win]}"
+    LEG_INIT[fusion-2]="$CARRY/$win.safetensors"
+    LEG_ARGS[fusion-2]="$FUSION2_CONTINUE --everything-steps $everything --lr ${CONTINUE_RATE[$win]} $frozen"
     if [ ! -f "${LEG_INIT[fusion-2]}" ]; then
       [ -d "$DIAG_ROOT/$win/checkpoints" ] || { log "fusion-2: neither ${LEG_INIT[fusion-2]} nor $DIAG_ROOT/$win is there"; return 2; }
       mkdir -p "$CARRY"
@@ -106,7 +111,8 @@ resolve_leg() {
         --note "v4 campaign: diagnosis arm $win, carried by rule L1 (TRAINING.md, 'fusion-2, rewritten from the diagnosis')"
     fi
     PRE_CHUNK=$win
-  else LEG_INIT[fusion-2]=${LEG_INIT[fusion-1]} LEG_ARGS[fusion-2]="$FUSION2_RESTART --lr ${DIAG_RATE[$win]}"; fi
+  else LEG_INIT[fusion-2]=${LEG_INIT[fusion-1]}
+    LEG_ARGS[fusion-2]="$FUSION2_RESTART --everything-steps @$((${everything#@} - 200)) --lr ${DIAG_RATE[$win]} $frozen"; fi
   log "fusion-2: the diagnosis' winner is $win (it beat v3-fusion: $beats): from ${LEG_INIT[fusion-2]}"
 }
 
@@ -176,7 +182,7 @@ run_legs() {
     local w="$ROOT/weights/$leg.safetensors" pick=(--checkpoint best)  # rule 5: best validated (latest stage)
     [ -f "$w" ] || "$VM" export-weights "$ROOT/$leg" "${pick[@]}" --out "$w" --note "v4 campaign leg $leg"
     evaluate "$leg" "${LEG_NET[$leg]}" "$w"
-    record "$leg" "from ${LEG_INIT[$leg]}; seeds from ${LEG_SEED[$leg]}; options: ${WORLD_OPTIONS:-none}; data: ${DATA_EXTRA:-default}; ${LEG_ARGS[$leg]}"
+    record "$leg" "from ${LEG_INIT[$leg]}; seeds from ${LEG_SEED[$leg]}; options: ${WORLD_OPTIONS:-none}; data: ${DATA_EXTRA:-default}; ${LEG_ARGS[$leg]}; global batch ${LEG_BATCH[$leg]}"
     mkdir -p "$CARRY"
     [ -f "$CARRY/$leg.safetensors" ] || "$VM" export-weights "$ROOT/$leg" "${pick[@]}" --fp16 \
       --out "$CARRY/$leg.safetensors" --note "v4 campaign leg $leg (TRAINING.md, 'v4 campaign: the long runs')"

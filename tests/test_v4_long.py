@@ -96,16 +96,19 @@ def test_real_wants_the_two_legs(tmp_path):
     assert rc == 2 and calls == []
 
 
-def _diag(tmp_path: Path, control: float, lowlr: float) -> dict[str, str]:
-    """Full-length records of the diagnosis arms, f-lowlr's run folder and a ps sampling log of its training."""
-    diag = tmp_path / "diag"
-    (diag / "f-lowlr" / "checkpoints").mkdir(parents=True)
-    (diag / "f-lowlr" / "checkpoints" / "step_000001000.pt").touch()
-    run = diag / "f-lowlr"
-    (diag / "cpu.log").write_text(f"1000 11:1:100:{run} 12:11:5:{run} 13:1:90:{diag / 'f-control'}\n"
-                                  f"1600 11:1:700:{run} 12:11:30:{run} 13:1:650:{diag / 'f-control'}\n")
-    rows = [{"arm": arm, "steps_scale": scale, "metrics": {"all": {"abs_rel": value}}}
-            for arm, value in (("f-control", control), ("f-lowlr", lowlr)) for scale in (0.5, 1)]
+def _diag(tmp_path: Path, **scores: float) -> dict[str, str]:
+    """Full-length records of the diagnosis arms (f_control=..., f_lowlr=..., f_fbn=..., f_fbn_lowlr=...; also a
+    half-length line each), their run folders and a ps sampling log of their training."""
+    diag, lines, rows = tmp_path / "diag", [], []
+    for k, (key, value) in enumerate(scores.items()):
+        arm = key.replace("_", "-")
+        run = diag / arm
+        (run / "checkpoints").mkdir(parents=True)
+        (run / "checkpoints" / "step_000001000.pt").touch()
+        lines += [f"{1000 + k} {10 * k + 1}:1:{100 * k}:{run} {10 * k + 2}:{10 * k + 1}:5:{run}",
+                  f"{1600 + k} {10 * k + 1}:1:{700 + 100 * k}:{run} {10 * k + 2}:{10 * k + 1}:30:{run}"]
+        rows += [{"arm": arm, "steps_scale": scale, "metrics": {"all": {"abs_rel": value}}} for scale in (0.5, 1)]
+    (diag / "cpu.log").write_text("\n".join(sorted(lines)) + "\n")
     (tmp_path / "diag.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
     return {"V4L_DIAG_ROOT": str(diag), "V4L_DIAG_RESULTS": str(tmp_path / "diag.jsonl")}
 
@@ -119,42 +122,46 @@ def _fusion2(tmp_path: Path, scores: str, diag: dict[str, str], baseline: bool =
 
 
 def test_fusion_2_continues_the_winning_diagnosis_arm_when_it_beats_v3_fusion(tmp_path):
-    diag = _diag(tmp_path, control=0.200, lowlr=0.195)  # f-lowlr more than 2 % lower: it wins
+    # f-lowlr beats f-control by more than 2 %; f-fbn-lowlr is within 2 % of it and freezes BatchNorm: it wins
+    diag = _diag(tmp_path, f_control=0.200, f_lowlr=0.195, f_fbn=0.30, f_fbn_lowlr=0.197)
     rc, calls = _fusion2(tmp_path, "fusionnet.safetensors=0.21", diag)
     assert rc == 0
-    carry = tmp_path / "carry" / "f-lowlr.safetensors"
+    carry = tmp_path / "carry" / "f-fbn-lowlr.safetensors"
     export = next(c for c in calls if c.startswith("export-weights"))
-    assert export.startswith(f"export-weights {tmp_path / 'diag' / 'f-lowlr'} --checkpoint last --fp16 --out {carry}")
+    assert export.startswith(f"export-weights {tmp_path / 'diag' / 'f-fbn-lowlr'} --checkpoint last --fp16 --out {carry}")
     train = next(c for c in calls if c.startswith("train"))
-    assert f"--init-from {carry}" in train and "--init-decoder" not in train
-    assert "--stages everything " in train and "--everything-steps 4500" in train and "--lr 5e-5" in train
-    assert "cell_finetune" not in train and "--data.synthetic-seed 2000" in train
+    assert f"--init-from {carry}" in train and "--init-decoder" not in train and "--freeze-bn" in train
+    assert "--stages everything " in train and "--everything-steps 3500" in train and "--lr 5e-5" in train
+    assert "cell_finetune" not in train and "--data.synthetic-seed 2000" in train and "--batch-size 2" in train
     rows = [json.loads(line) for line in (tmp_path / "long.jsonl").read_text().splitlines()]
-    assert rows[-1]["arm"] == "fusion-2" and "f-lowlr.safetensors; seeds from 2000" in rows[-1]["recipe"]
+    assert rows[-1]["arm"] == "fusion-2" and "f-fbn-lowlr.safetensors; seeds from 2000" in rows[-1]["recipe"]
     arm = next(c for c in rows[-1]["chunks"] if c["role"] == "arm")  # the arm's CPU time counts for the leg
-    assert (arm["cpu_s"], arm["wall_s"], arm["end_step"]) == (730.0, 600.0, 1000)
+    assert (arm["cpu_s"], arm["wall_s"], arm["end_step"]) == (1030.0, 600.0, 1000)
     assert sorted(c["role"] for c in rows[-1]["chunks"]) == ["arm", "prerender", "train"]
 
 
 def test_fusion_2_starts_from_pair_1_with_the_winners_recipe_when_it_does_not_beat_v3_fusion(tmp_path):
-    diag = _diag(tmp_path, control=0.215, lowlr=0.212)  # within 2 %: f-control wins, and loses to v3-fusion
+    # f-lowlr within 2 % of f-control, the frozen arms far behind: f-control wins, and loses to v3-fusion
+    diag = _diag(tmp_path, f_control=0.215, f_lowlr=0.212, f_fbn=0.25, f_fbn_lowlr=0.24)
     rc, calls = _fusion2(tmp_path, "fusionnet.safetensors=0.21", diag)
     assert rc == 0 and not any(c.startswith("export-weights") and "diag" in c for c in calls)
     train = next(c for c in calls if c.startswith("train"))
     assert f"--init-from {tmp_path / 'carry' / 'pair-1.safetensors'}" in train and "--init-decoder" in train
-    assert "--stages cell_decoder fpn_encoder everything " in train and "--everything-steps 4300" in train
-    assert "--lr 2e-4" in train
+    assert "--stages cell_decoder fpn_encoder everything " in train and "--everything-steps 1550" in train
+    assert "--lr 2e-4" in train and "--freeze-bn" not in train and "--batch-size 4" in train  # BatchNorm sees 2+
     rows = [json.loads(line) for line in (tmp_path / "long.jsonl").read_text().splitlines()]
-    assert all(c["role"] != "arm" for c in rows[-1]["chunks"])
+    assert all(c["role"] != "arm" for c in rows[-1]["chunks"]) and rows[-1]["recipe"].endswith("global batch 4")
 
 
 def test_fusion_2_needs_the_records_it_is_resolved_from(tmp_path):
-    diag = _diag(tmp_path, control=0.2, lowlr=0.19)
+    diag = _diag(tmp_path, f_control=0.2, f_lowlr=0.19, f_fbn=0.2, f_fbn_lowlr=0.2)
     rc, calls = _fusion2(tmp_path, "", diag, baseline=False)  # v3-fusion was never scored
     assert rc == 2 and not any(c.startswith("train") for c in calls)
-    (tmp_path / "diag.jsonl").write_text((tmp_path / "diag.jsonl").read_text().splitlines()[0] + "\n")
+    full = [line for line in (tmp_path / "diag.jsonl").read_text().splitlines() if '"f-fbn"' not in line
+            or '"steps_scale": 0.5' in line]
+    (tmp_path / "diag.jsonl").write_text("\n".join(full) + "\n")
     assert _run(tmp_path, tmp_path / "s1", what="baseline")[0] == 0
-    rc, calls = _run(tmp_path, tmp_path / "s2", V4L_LEGS="fusion-2", **diag)  # only a half-length arm recorded
+    rc, calls = _run(tmp_path, tmp_path / "s2", V4L_LEGS="fusion-2", **diag)  # f-fbn: only a half-length record
     assert rc == 2 and not any(c.startswith("train") for c in calls)
 
 
