@@ -99,8 +99,8 @@ resolve_leg() {
     log "fusion-2: needs the full-length records of f-control and f-lowlr (scripts/v4_fusion_diag.sh) and of v3-fusion ($0 baseline)"; return 2; }
   read -r win beats <<< "$out"
   # with frozen BatchNorm two ranks of batch 1 compute what the arm did; without, each rank takes the arm's 2 images
-  local frozen="" everything=@3500
-  if [[ $win == f-fbn* ]]; then frozen=--freeze-bn; else LEG_BATCH[fusion-2]=4 everything=@1750; fi
+  local frozen="" everything=@4500
+  if [[ $win == f-fbn* ]]; then frozen=--freeze-bn; else LEG_BATCH[fusion-2]=4 everything=@2250; fi
   if [ "$beats" = yes ]; then
     LEG_INIT[fusion-2]="$CARRY/$win.safetensors"
     LEG_ARGS[fusion-2]="$FUSION2_CONTINUE --everything-steps $everything --lr ${CONTINUE_RATE[$win]} $frozen"

@@ -131,7 +131,7 @@ def test_fusion_2_continues_the_winning_diagnosis_arm_when_it_beats_v3_fusion(tm
     assert export.startswith(f"export-weights {tmp_path / 'diag' / 'f-fbn-lowlr'} --checkpoint last --fp16 --out {carry}")
     train = next(c for c in calls if c.startswith("train"))
     assert f"--init-from {carry}" in train and "--init-decoder" not in train and "--freeze-bn" in train
-    assert "--stages everything " in train and "--everything-steps 3500" in train and "--lr 5e-5" in train
+    assert "--stages everything " in train and "--everything-steps 4500" in train and "--lr 5e-5" in train
     assert "cell_finetune" not in train and "--data.synthetic-seed 2000" in train and "--batch-size 2" in train
     rows = [json.loads(line) for line in (tmp_path / "long.jsonl").read_text().splitlines()]
     assert rows[-1]["arm"] == "fusion-2" and "f-fbn-lowlr.safetensors; seeds from 2000" in rows[-1]["recipe"]
@@ -147,7 +147,7 @@ def test_fusion_2_starts_from_pair_1_with_the_winners_recipe_when_it_does_not_be
     assert rc == 0 and not any(c.startswith("export-weights") and "diag" in c for c in calls)
     train = next(c for c in calls if c.startswith("train"))
     assert f"--init-from {tmp_path / 'carry' / 'pair-1.safetensors'}" in train and "--init-decoder" in train
-    assert "--stages cell_decoder fpn_encoder everything " in train and "--everything-steps 1550" in train
+    assert "--stages cell_decoder fpn_encoder everything " in train and "--everything-steps 2050" in train
     assert "--lr 2e-4" in train and "--freeze-bn" not in train and "--batch-size 4" in train  # BatchNorm sees 2+
     rows = [json.loads(line) for line in (tmp_path / "long.jsonl").read_text().splitlines()]
     assert all(c["role"] != "arm" for c in rows[-1]["chunks"]) and rows[-1]["recipe"].endswith("global batch 4")
