@@ -77,3 +77,20 @@ if diag[frozen] <= diag[win] / 0.98:
 print(win, "yes" if diag[win] < long["v3-fusion"] else "no")
 PYEOF
 }
+
+# v4_abs_rel RESULTS ARM SCALE: prints ARM's recorded abs-rel over the 8 validation scenes at step scale SCALE;
+# exit status 2 without a record
+v4_abs_rel() {
+  "$PY" - "$1" "$2" "$3" <<'PYEOF'
+import json, sys
+path, arm, scale = sys.argv[1], sys.argv[2], float(sys.argv[3])
+try:
+    rows = [json.loads(line) for line in open(path, encoding="utf-8") if line.strip()]
+except FileNotFoundError:
+    rows = []
+score = [r["metrics"]["all"]["abs_rel"] for r in rows if r["arm"] == arm and float(r["steps_scale"]) == scale]
+if not score:
+    sys.exit(2)
+print(score[-1])
+PYEOF
+}

@@ -58,10 +58,10 @@ DATA_EXTRA="--data.scale-range 0.5 2.0 --data.scale-range-narrow None"
 # polled CPU time joins the leg's chunks; otherwise fusion-2 starts from pair-1 with W's recipe. It takes W's
 # --freeze-bn; without it, the global batch is 4 (each rank's BatchNorm sees W's 2 images) for half the steps. The
 # same 200 scenes as fusion-1 (seeds 2000-2199; their frames are on disk).
-declare -A LEG_NET=( [pair-1]=pair [fusion-1]=fusion [fusion-2]=fusion )
+declare -A LEG_NET=( [pair-1]=pair [fusion-1]=fusion [fusion-2]=fusion [fusion-3]=fusion )
 declare -A LEG_INIT=( [pair-1]=src/videomvs/weights/pairnet.safetensors [fusion-1]="$CARRY/pair-1.safetensors" )
-declare -A LEG_BATCH=( [pair-1]=8 [fusion-1]=2 [fusion-2]=2 )  # the global batch; each of the $RANKS processes takes a share
-declare -A LEG_SEED=( [pair-1]=2000 [fusion-1]=2000 [fusion-2]=2000 )  # the first training scene's seed
+declare -A LEG_BATCH=( [pair-1]=8 [fusion-1]=2 [fusion-2]=2 [fusion-3]=2 )  # the global batch; each of the $RANKS processes takes a share
+declare -A LEG_SEED=( [pair-1]=2000 [fusion-1]=2000 [fusion-2]=2000 [fusion-3]=2200 )  # the first training scene's seed
 declare -A LEG_ARGS=(
   [pair-1]="--freeze-backbone-steps 0 --lr 2e-4 --lr-schedule cosine --warmup-steps @50 --steps @2000 --val-every @250 --bn-recalibration-batches 10"
   [fusion-1]="--init-decoder --bn-recalibration-batches 20 --lr 2e-4 --lr-schedule cosine --warmup-steps @50 --finetune-lr 5e-5 --cell-decoder-steps @550 --fpn-encoder-steps @550 --everything-steps @5520 --cell-finetune-steps @1380 --val-every @500"
@@ -73,7 +73,11 @@ declare -A CONTINUE_RATE=( [f-control]=1e-4 [f-lowlr]=5e-5 [f-fbn]=1e-4 [f-fbn-l
 FUSION2_CONTINUE="--stages everything --bn-recalibration-batches 20 --lr-schedule cosine --warmup-steps @50 --val-every @500"
 FUSION2_RESTART="--init-decoder --stages cell_decoder fpn_encoder everything --bn-recalibration-batches 20 --lr-schedule cosine --warmup-steps @50 --cell-decoder-steps @100 --fpn-encoder-steps @100 --val-every @500"
 PRE_CHUNK=""  # a diagnosis arm whose polled CPU time is the first chunk of the leg (resolve_leg)
-LEG_ORDER="pair-1 fusion-1 fusion-2"
+# fusion-3 (written on 2026-12-24 while fusion-2 ran, before its result; TRAINING.md, "fusion-3"): the rest of the
+# campaign's 8 CPU-hours on 200 new scenes (seeds 2200-2399), continuing fusion-2 if rule L1 carries it (against
+# fusion-2's start), else fusion-2's start and recipe again; FUSION3_STEPS everything steps (half at batch 4)
+FUSION3_STEPS=3000
+LEG_ORDER="pair-1 fusion-1 fusion-2 fusion-3"
 # held legs (V4L_HELD, none) run only when V4L_LEGS names them; fusion-2 was held until the diagnosis of fusion-1
 # rewrote it, and now waits by itself for the records it is resolved from
 HELD_LEGS=${V4L_HELD:-}
@@ -91,29 +95,52 @@ DATA=(--data.world mix --data.rooms-fraction 0.75 --data.synthetic-train "${V4L_
 COMMON=(--preset small --threads 1 --amp "${V4_AMP:-auto}" --arch.backbone efficientnet-lite0 --cost-loss-weight 1.0
         --preview-every 0 --no-progress --seed 0 --ckpt-every 50 --keep-checkpoints 2)
 
-# resolve_leg LEG: the start and arguments of a leg that rule L1 decides when it begins (fusion-2)
-resolve_leg() {
-  [ "$1" = fusion-2 ] || return 0
-  local out win beats
+# resolve_fusion2 [STEPS]: fusion-2's start, arguments and batch from the diagnosis' winner (sets WIN, WIN_BEATS:
+# yes when WIN beat v3-fusion, FROZEN: --freeze-bn or empty, and LEG_INIT/LEG_ARGS/LEG_BATCH of fusion-2; STEPS:
+# its everything steps with frozen BatchNorm, 4500; half of them at batch 4 without)
+resolve_fusion2() {
+  local out everything=@${1:-4500}
   out=$(v4_diag_winner "$DIAG_RESULTS" "$RESULTS" "$SCALE") || {
-    log "fusion-2: needs the full-length records of f-control and f-lowlr (scripts/v4_fusion_diag.sh) and of v3-fusion ($0 baseline)"; return 2; }
-  read -r win beats <<< "$out"
+    log "fusion-2: needs the full-length records of the diagnosis arms (scripts/v4_fusion_diag.sh) and of v3-fusion ($0 baseline)"; return 2; }
+  read -r WIN WIN_BEATS <<< "$out"
   # with frozen BatchNorm two ranks of batch 1 compute what the arm did; without, each rank takes the arm's 2 images
-  local frozen="" everything=@4500
-  if [[ $win == f-fbn* ]]; then frozen=--freeze-bn; else LEG_BATCH[fusion-2]=4 everything=@2250; fi
-  if [ "$beats" = yes ]; then
-    LEG_INIT[fusion-2]="$CARRY/$win.safetensors"
-    LEG_ARGS[fusion-2]="$FUSION2_CONTINUE --everything-steps $everything --lr ${CONTINUE_RATE[$win]} $frozen"
-    if [ ! -f "${LEG_INIT[fusion-2]}" ]; then
-      [ -d "$DIAG_ROOT/$win/checkpoints" ] || { log "fusion-2: neither ${LEG_INIT[fusion-2]} nor $DIAG_ROOT/$win is there"; return 2; }
-      mkdir -p "$CARRY"
-      "$VM" export-weights "$DIAG_ROOT/$win" --checkpoint last --fp16 --out "${LEG_INIT[fusion-2]}" \
-        --note "v4 campaign: diagnosis arm $win, carried by rule L1 (TRAINING.md, 'fusion-2, rewritten from the diagnosis')"
-    fi
-    PRE_CHUNK=$win
+  FROZEN=""
+  if [[ $WIN == f-fbn* ]]; then FROZEN=--freeze-bn; else LEG_BATCH[fusion-2]=4 everything=@$((${everything#@} / 2)); fi
+  if [ "$WIN_BEATS" = yes ]; then
+    LEG_INIT[fusion-2]="$CARRY/$WIN.safetensors"
+    LEG_ARGS[fusion-2]="$FUSION2_CONTINUE --everything-steps $everything --lr ${CONTINUE_RATE[$WIN]} $FROZEN"
   else LEG_INIT[fusion-2]=${LEG_INIT[fusion-1]}
-    LEG_ARGS[fusion-2]="$FUSION2_RESTART --everything-steps @$((${everything#@} - 200)) --lr ${DIAG_RATE[$win]} $frozen"; fi
-  log "fusion-2: the diagnosis' winner is $win (it beat v3-fusion: $beats): from ${LEG_INIT[fusion-2]}"
+    LEG_ARGS[fusion-2]="$FUSION2_RESTART --everything-steps @$((${everything#@} - 200)) --lr ${DIAG_RATE[$WIN]} $FROZEN"; fi
+}
+
+# resolve_leg LEG: the start and arguments of a leg that rule L1 decides when it begins (fusion-2, fusion-3)
+resolve_leg() {
+  case "$1" in
+  fusion-2)
+    resolve_fusion2 || return
+    if [ "$WIN_BEATS" = yes ] && [ ! -f "${LEG_INIT[fusion-2]}" ]; then  # carry the winning arm
+      [ -d "$DIAG_ROOT/$WIN/checkpoints" ] || { log "fusion-2: neither ${LEG_INIT[fusion-2]} nor $DIAG_ROOT/$WIN is there"; return 2; }
+      mkdir -p "$CARRY"
+      "$VM" export-weights "$DIAG_ROOT/$WIN" --checkpoint last --fp16 --out "${LEG_INIT[fusion-2]}" \
+        --note "v4 campaign: diagnosis arm $WIN, carried by rule L1 (TRAINING.md, 'fusion-2, rewritten from the diagnosis')"
+    fi
+    [ "$WIN_BEATS" = yes ] && PRE_CHUNK=$WIN
+    log "fusion-2: the diagnosis' winner is $WIN (it beat v3-fusion: $WIN_BEATS): from ${LEG_INIT[fusion-2]}" ;;
+  fusion-3)
+    # fusion-2's own start and reference (rule L1): WIN if it beat v3-fusion, else pair-1 and v3-fusion
+    resolve_fusion2 "$FUSION3_STEPS" || return
+    local ref f2 carried
+    if [ "$WIN_BEATS" = yes ]; then ref=$(v4_abs_rel "$DIAG_RESULTS" "$WIN" 1); else ref=$(v4_abs_rel "$RESULTS" v3-fusion "$SCALE"); fi
+    f2=$(v4_abs_rel "$RESULTS" fusion-2 "$SCALE") || { log "fusion-3: fusion-2 is not recorded"; return 2; }
+    carried=$("$PY" -c "import sys; print('yes' if float(sys.argv[1]) < float(sys.argv[2]) else 'no')" "$f2" "$ref")
+    LEG_BATCH[fusion-3]=${LEG_BATCH[fusion-2]}
+    if [ "$carried" = yes ]; then  # continue fusion-2 as fusion-2 continued its start
+      LEG_INIT[fusion-3]="$CARRY/fusion-2.safetensors"
+      LEG_ARGS[fusion-3]="$FUSION2_CONTINUE --everything-steps @$FUSION3_STEPS --lr ${CONTINUE_RATE[$WIN]} $FROZEN"
+      [ "${LEG_BATCH[fusion-3]}" = 4 ] && LEG_ARGS[fusion-3]="${LEG_ARGS[fusion-3]/@$FUSION3_STEPS/@$((FUSION3_STEPS / 2))}"
+    else LEG_INIT[fusion-3]=${LEG_INIT[fusion-2]} LEG_ARGS[fusion-3]=${LEG_ARGS[fusion-2]}; fi
+    log "fusion-3: fusion-2 beat its start ($f2 against $ref): $carried; from ${LEG_INIT[fusion-3]}" ;;
+  esac
 }
 
 # train_leg LEG: render the leg's frames into the frame cache (scene by scene, one process per core of

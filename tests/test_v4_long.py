@@ -166,8 +166,35 @@ def test_fusion_2_needs_the_records_it_is_resolved_from(tmp_path):
 
 
 def test_a_held_leg_runs_only_when_named(tmp_path):
-    held = "pair-1 fusion-1 fusion-2"
+    held = "pair-1 fusion-1 fusion-2 fusion-3"
     rc, calls = _run(tmp_path, tmp_path / "s1", V4L_HELD=held)
     assert rc == 0 and not any(c.startswith(("train", "prerender")) for c in calls)
     rc, calls = _run(tmp_path, tmp_path / "s1", V4L_HELD=held, V4L_LEGS="pair-1")
     assert rc == 0 and any(c.startswith("train pair") for c in calls)
+
+
+def _fusion3(tmp_path: Path, fusion2: float) -> list[str]:
+    """fusion-2 continues f-fbn-lowlr (abs-rel 0.197) and scores FUSION2; then fusion-3's calls."""
+    diag = _diag(tmp_path, f_control=0.200, f_lowlr=0.195, f_fbn=0.30, f_fbn_lowlr=0.197)
+    scores = f"fusionnet.safetensors=0.21 fusion-2.safetensors={fusion2}"
+    assert _fusion2(tmp_path, scores, diag)[0] == 0
+    rc, calls = _run(tmp_path, tmp_path / "s3", V4L_RENDER_CORES="0", FAKE_SCORES=scores, V4L_LEGS="fusion-2 fusion-3",
+                     **diag)
+    assert rc == 0
+    trains = [c for c in calls if c.startswith("train")]
+    assert len(trains) == 1 and "/fusion-3" in trains[0]  # fusion-2 is recorded
+    assert all("--data.synthetic-seed 2200" in c for c in calls if c.startswith("prerender"))
+    return trains[0].split()
+
+
+def test_fusion_3_continues_fusion_2_when_rule_l1_carries_it(tmp_path):
+    train = " ".join(_fusion3(tmp_path, 0.19))
+    assert f"--init-from {tmp_path / 'carry' / 'fusion-2.safetensors'}" in train and "--freeze-bn" in train
+    assert "--stages everything " in train and "--everything-steps 3000" in train and "--lr 5e-5" in train
+    assert "--data.synthetic-seed 2200" in train
+
+
+def test_fusion_3_goes_back_to_fusion_2s_start_when_fusion_2_lost(tmp_path):
+    train = " ".join(_fusion3(tmp_path, 0.20))
+    assert f"--init-from {tmp_path / 'carry' / 'f-fbn-lowlr.safetensors'}" in train
+    assert "--everything-steps 3000" in train and "--freeze-bn" in train and "--lr 5e-5" in train
