@@ -1,7 +1,7 @@
 """A stand-in for the videomvs CLI in the tests of the v4 campaign scripts (scripts/v4_campaign.sh, v4_long.sh):
 it logs each command line to $FAKE_LOG and writes the files the scripts read, so that no training runs.
 
-train writes config.json and a checkpoint at --steps (with FAKE_DIE set, a fresh run dies with status 137 after
+train writes config.json and a checkpoint at --steps (after FAKE_TRAIN_SLEEP seconds, 0; with FAKE_DIE set, a fresh run dies with status 137 after
 a checkpoint at step 2); prerender takes half a second (fails with FAKE_RENDER_FAIL set); evaluate-suite writes a table1.csv
 with abs-rel 0.25 / 0.30 on the v3world / allworld halves and 0.27 over all 8 scenes (FAKE_SCORES="NAME=V ..." sets the
 latter for the weights file named NAME)."""
@@ -25,7 +25,7 @@ for a in "$@"; do
   [ "$a" = "--resume" ] && resume=1; prev=$a
 done
 case "$cmd" in
-  train) mkdir -p "$out/checkpoints"; echo '{}' > "$out/config.json"
+  train) mkdir -p "$out/checkpoints"; echo '{}' > "$out/config.json"; sleep "${FAKE_TRAIN_SLEEP:-0}"
     if [ "$resume" = 0 ] && [ -n "${FAKE_DIE:-}" ]; then touch "$out/checkpoints/step_000000002.pt"; sleep 1; exit 137; fi
     [ "$steps" = 0 ] || { sleep 1; touch "$out/checkpoints/step_$(printf %09d "$steps").pt"; } ;;
   prerender) [ -z "$run" ] || [ -f "$run/config.json" ] || exit 3; sleep 0.5; [ -z "${FAKE_RENDER_FAIL:-}" ] || exit 2 ;;

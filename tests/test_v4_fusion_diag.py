@@ -14,7 +14,7 @@ def _run(tmp_path: Path, arms: str) -> tuple[int, list[str]]:
     env = {"V4D_ROOT": str(tmp_path / "diag"), "V4D_RESULTS": str(tmp_path / "diag.jsonl"), "V4D_ARMS": arms,
            "V4D_CORES": "none none", "V4D_VAL": str(tmp_path / "val"), "V4D_FRAMES": str(tmp_path / "frames"),
            "V4D_STEPS_SCALE": "0.01", "V4_AMP": "off",
-           "V4P_EVERY": "0.2", "V4P_WAIT": "30"}
+           "V4P_EVERY": "0.2", "V4P_WAIT": "30", "FAKE_TRAIN_SLEEP": "1"}
     rc, calls, output = run_script(tmp_path, "v4_fusion_diag.sh", "", env)
     assert rc == 0, output
     return rc, calls
@@ -49,3 +49,4 @@ def test_the_frozen_batchnorm_arms_add_freeze_bn_and_the_cpu_time_is_sampled(tmp
     assert all(r["recipe"].endswith("; --freeze-bn; last checkpoint") for r in rows)
     poll = (tmp_path / "diag" / "x0.01" / "cpu.log").read_text().splitlines()  # sampled while the arms trained
     assert poll and all(line.split()[0].isdigit() for line in poll)
+    assert any("/x0.01/f-fbn-lowlr " in line + " " for line in poll)  # an arm's process, by its run folder
