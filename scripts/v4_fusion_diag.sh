@@ -51,7 +51,8 @@ arm() {  # arm NAME CORE
   mkdir -p "$ROOT/weights"
   [ -f "$w" ] || "$VM" export-weights "$run" --checkpoint last --out "$w"
   $(on "$2") env PY="$PY" VM="$VM" bash -c "$(declare -f v4_score); v4_score '$ROOT/eval/$1' '$VAL' fusion '$w'"
-  "$PY" benchmarks/v4_record.py "$ROOT" "$1" "$SCALE" "${ARM_DATA[$1]:-default scale augmentation}; lr ${ARM_LR[$1]}${ARM_EXTRA[$1]:+; ${ARM_EXTRA[$1]}}; last checkpoint" >> "$RESULTS"
+  # the two arms may end together: one record at a time, or their lines can run into one
+  flock "$ROOT/.record.lock" "$PY" benchmarks/v4_record.py "$ROOT" "$1" "$SCALE" "${ARM_DATA[$1]:-default scale augmentation}; lr ${ARM_LR[$1]}${ARM_EXTRA[$1]:+; ${ARM_EXTRA[$1]}}; last checkpoint" >> "$RESULTS"
 }
 read -r one two <<< "${V4D_ARMS:-f-control f-lowlr}"
 read -r core1 core2 <<< "${V4D_CORES:-0 1}"
