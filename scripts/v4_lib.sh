@@ -35,23 +35,6 @@ v4_score() {
   done
 }
 
-# v4_beats RESULTS LEG REF SCALE: prints yes when LEG's recorded abs-rel over all 8 validation scenes is lower than
-# REF's (rule L1), no otherwise; exit status 2 when either has no record at this step scale
-v4_beats() {
-  "$PY" - "$1" "$2" "$3" "$4" <<'PYEOF'
-import json, sys
-path, leg, ref, scale = sys.argv[1], sys.argv[2], sys.argv[3], float(sys.argv[4])
-try:
-    rows = [json.loads(line) for line in open(path, encoding="utf-8") if line.strip()]
-except FileNotFoundError:
-    rows = []
-score = {r["arm"]: r["metrics"]["all"]["abs_rel"] for r in rows if float(r["steps_scale"]) == scale}
-if leg not in score or ref not in score:
-    sys.exit(2)
-print("yes" if score[leg] < score[ref] else "no")
-PYEOF
-}
-
 # v4_diag_winner DIAG LONG SCALE: prints "ARM BEATS": ARM is the winner of the full-length diagnosis arms in DIAG
 # (TRAINING.md, "A third cause, and two more arms"): of f-control and f-lowlr, f-lowlr if its abs-rel over the 8
 # validation scenes is more than 2 % below f-control's, else f-control; then the lowest of that one, f-fbn and
