@@ -56,3 +56,62 @@ def test_a_polled_chunk_names_the_bad_line_and_the_missing_run(tmp_path):
     log.write_text(f"100 5:0:99:{tmp_path / 'other'}\n")
     missing = subprocess.run(record, capture_output=True, text=True)
     assert missing.returncode == 2 and f"no sample of a process whose last argument is {run}" in missing.stderr
+
+
+def _record(arm: str, abs_rel: float, *, scale: float = 1.0, chunks_cpu_s: tuple[float, ...] = ()) -> str:
+    metrics = {w: {"abs_rel": abs_rel, "delta1": 0.5, "rmse": 0.4} for w in ("v3world", "allworld", "all")}
+    row = {"arm": arm, "steps_scale": scale, "metrics": metrics, "reliance": {}, "cpu": "x", "amp": "off",
+           "wall_s": 60.0}
+    if chunks_cpu_s:
+        row["chunks"] = [{"role": "train", "cpu_s": s} for s in chunks_cpu_s]
+    return json.dumps(row) + "\n"
+
+
+def _v4_record(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(REPO / "benchmarks" / "v4_record.py"), *map(str, args)],
+                          capture_output=True, text=True)
+
+
+def test_scores_are_the_last_record_of_each_arm_at_the_step_scale(tmp_path):
+    results = tmp_path / "r.jsonl"
+    results.write_text(_record("a", 0.3) + _record("a", 0.25) + _record("b", 0.2, scale=0.01) + "\n")
+    assert _v4_record("--scores", results, 1).stdout.split("\n")[:-1] == ["a 0.25"]
+    assert _v4_record("--scores", results, 0.01).stdout.strip() == "b 0.2"
+    missing = _v4_record("--scores", tmp_path / "none.jsonl", 1)
+    assert missing.returncode == 0 and missing.stdout == ""
+    results.write_text(_record("a", 0.3) + "{not json\n")
+    bad = _v4_record("--scores", results, 1)
+    assert bad.returncode == 2 and f"{results}:2: expected one JSON record" in bad.stderr
+    assert "Traceback" not in bad.stderr
+
+
+def test_the_diagnosis_winner_follows_the_rule(tmp_path):
+    diag, long = tmp_path / "diag.jsonl", tmp_path / "long.jsonl"
+    long.write_text(_record("v3-fusion", 0.20))
+
+    def winner(control: float, lowlr: float, fbn: float, fbn_lowlr: float) -> str:
+        diag.write_text(_record("f-control", control) + _record("f-lowlr", lowlr) + _record("f-fbn", fbn)
+                        + _record("f-fbn-lowlr", fbn_lowlr))
+        out = _v4_record("--diag-winner", diag, long, 1)
+        assert out.returncode == 0, out.stderr
+        return out.stdout.strip()
+
+    assert winner(0.200, 0.199, 0.30, 0.30) == "f-control no"  # f-lowlr not 2 % below; f-control = v3-fusion
+    assert winner(0.200, 0.190, 0.30, 0.30) == "f-lowlr yes"  # more than 2 % below
+    assert winner(0.190, 0.300, 0.193, 0.194) == "f-fbn yes"  # frozen within 2 % of a lower one wins
+    assert winner(0.180, 0.300, 0.250, 0.183) == "f-fbn-lowlr yes"  # the lower frozen one, within 2 %
+    assert winner(0.180, 0.300, 0.190, 0.195) == "f-control yes"  # frozen more than 2 % worse
+    diag.write_text(_record("f-control", 0.2) + _record("f-lowlr", 0.2) + _record("f-fbn", 0.2))
+    assert _v4_record("--diag-winner", diag, long, 1).returncode == 2  # f-fbn-lowlr not recorded
+    diag.write_text(_record("f-control", 0.2) + _record("f-lowlr", 0.2) + _record("f-fbn", 0.2)
+                    + _record("f-fbn-lowlr", 0.2))
+    assert _v4_record("--diag-winner", diag, long, 0.01).returncode == 2  # no v3-fusion at that scale
+
+
+def test_the_table_ends_with_the_cpu_hours_of_the_chunks(tmp_path):
+    results = tmp_path / "r.jsonl"
+    results.write_text(_record("v3-pair", 0.2) + _record("pair-1", 0.17, chunks_cpu_s=(1800, 1800))
+                       + _record("fusion-1", 0.2, chunks_cpu_s=(10800,)))
+    out = _v4_record("--table", results).stdout
+    assert out.splitlines()[-1] == ("CPU-hours of the chunks: pair-1 1.00, fusion-1 3.00; total 4.00, 75 % on "
+                                    "fusion legs")
