@@ -59,16 +59,36 @@ def weight_sets(args: argparse.Namespace) -> dict[str, dict[str, Path]]:
     return sets
 
 
+def frame_scale(pred_hw: np.ndarray, gt_hw: np.ndarray) -> float:
+    """The scale of a prediction: its median over the ground truth's median, on the pixels :func:`depth_metrics`
+    scores (the prediction upsampled to the ground truth's size as there); 1.0 when no pixel is scored.
+
+    Args:
+        pred_hw: (h, w) predicted depth in metres; gt_hw: (H, W) ground-truth depth in metres.
+    """
+    from videomvs.metrics import upsample_nearest, valid_mask
+
+    valid = valid_mask(gt_hw)
+    if not valid.any():
+        return 1.0
+    return float(np.median(upsample_nearest(pred_hw, gt_hw.shape)[valid]) / np.median(gt_hw[valid]))
+
+
 def evaluate(weights: Path, scene_dir: Path, size: tuple[int, int], max_frames: int | None,
              device: str = "cpu") -> dict:
+    """Predict ``scene_dir`` online and measure it (the eight metrics, mean over keyframes), beside the constant
+    predictors; ``model_median_aligned``: the metrics of every prediction divided by its :func:`frame_scale` (what
+    is left is the shape error); ``scale``: the median, 10th and 90th percentile over keyframes of that scale."""
     model = load_weights(weights).to(device)
     scene = load_scene(scene_dir, check_files=False, max_frames=max_frames)
     predictor = OnlineDepthPredictor(model, scene.K, scene.image_size, network_size=size, device=device)
-    rows, const_frame, preds_gts = [], [], []
+    rows, aligned, scales, const_frame, preds_gts = [], [], [], [], []
     start = time.perf_counter()
     for pred in predict_scene(predictor, scene, progress=False):
         gt = scene.depth(pred.index)
         rows.append(depth_metrics(pred.depth_hw, gt))
+        scales.append(frame_scale(pred.depth_hw, gt))
+        aligned.append(depth_metrics(pred.depth_hw / scales[-1], gt))
         valid = gt >= 0.5
         median = float(np.median(gt[valid])) if valid.any() else 1.0
         const_frame.append(depth_metrics(np.full_like(pred.depth_hw, median), gt))
@@ -77,7 +97,10 @@ def evaluate(weights: Path, scene_dir: Path, size: tuple[int, int], max_frames: 
     all_gt = np.concatenate([g[g >= 0.5].ravel() for _, g in preds_gts]) if preds_gts else np.ones(1)
     scene_median = float(np.median(all_gt))
     const_scene = [depth_metrics(np.full(shape, scene_median, np.float32), g) for shape, g in preds_gts]
-    return {"model": mean_metrics(rows), "const_frame_median": mean_metrics(const_frame),
+    scale = {k: float(np.percentile(scales, q)) if scales else float("nan")
+             for k, q in (("median", 50), ("p10", 10), ("p90", 90))}
+    return {"model": mean_metrics(rows), "model_median_aligned": mean_metrics(aligned), "scale": scale,
+            "const_frame_median": mean_metrics(const_frame),
             "const_scene_median": mean_metrics(const_scene), "n_keyframes": len(rows), "seconds": seconds}
 
 
@@ -138,7 +161,11 @@ def main() -> int:
         rows["constant (scene median GT)"] = last["const_scene_median"]
         md.append(table(f"{name} ({last['n_keyframes']} keyframes; {last['seconds'] / max(last['n_keyframes'], 1):.2f} "
                         f"s per keyframe of {list(res)[-1]})", rows))
-        print(md[-1], "\n", flush=True)
+        md.append("median-aligned (each prediction divided by its scale, median predicted / median true depth): "
+                  + "; ".join(f"{row} abs_rel {r['model_median_aligned']['abs_rel']:.4f}, scale "
+                              f"{r['scale']['median']:.3f} ({r['scale']['p10']:.3f}–{r['scale']['p90']:.3f})"
+                              for row, r in res.items()))
+        print(md[-2], "\n", md[-1], "\n", flush=True)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "results.json").write_text(json.dumps(out, indent=2))
     (args.out / "results.md").write_text("\n\n".join(md) + "\n")

@@ -9,7 +9,8 @@ synthetic validation set. It
 
 1. runs ``benchmarks/eval_bundled.py`` with the sets ``v3`` (the bundled files) and ``v4`` (``--pair``,
    ``--fusion``) on the held-out synthetic scenes of both worlds, HoloLens and the ICL-NUIM living room
-   (``DIR/eval/results.json``, ``results.md``; kept and not redone when present);
+   (``DIR/eval/results.json``, ``results.md``; kept and not redone when present; besides the eight metrics, the
+   median-aligned ones and each keyframe's scale, median predicted over median true depth);
 2. measures the cost-volume reliance of the four networks on the first ``--reliance-frames`` HoloLens frames
    (``benchmarks/pose_scale.py``'s ``measure``; ``DIR/pose_scale-NAME.json``, kept when present);
 3. decides by the rule of v3, written in the issue before the campaign: **bundle v4 only if v4 fusion has a lower
@@ -101,6 +102,14 @@ def markdown(decision: dict, reliance: dict[str, float]) -> str:
     return "\n".join(lines)
 
 
+def _shown(path: Path) -> str:
+    """``path`` relative to the repository when inside it (the record is tracked), else as given."""
+    try:
+        return str(path.resolve().relative_to(REPO))
+    except ValueError:
+        return str(path)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Command line (see the module docstring)."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -142,9 +151,13 @@ def main(argv: list[str] | None = None) -> int:
     decision = decide(scenes, reliance, args.fusion.stat().st_size / 1e6)
     md = markdown(decision, reliance)
     print(md)
-    record = {"weights": {k: str(v) for k, v in sets.items()}, "reliance_hololens": reliance,
+    record = {"weights": {k: _shown(v) for k, v in sets.items()}, "reliance_hololens": reliance,
               "reliance_frames": args.reliance_frames, **decision,
-              "scenes": {s: {row: r["model"] for row, r in res.items()} for s, res in scenes.items()}}
+              "scenes": {s: {row: r["model"] for row, r in res.items()} for s, res in scenes.items()},
+              "scenes_median_aligned": {s: {row: r["model_median_aligned"] for row, r in res.items()}
+                                        for s, res in scenes.items() if all("scale" in r for r in res.values())},
+              "scale": {s: {row: r["scale"] for row, r in res.items()} for s, res in scenes.items()
+                        if all("scale" in r for r in res.values())}}
     write_text_atomic(args.record, json.dumps(record, indent=1) + "\n")
     write_text_atomic(args.out / "decision.md", md + "\n")
     print(f"wrote {args.record} and {args.out / 'decision.md'}")

@@ -79,3 +79,21 @@ def test_main_records_the_decision_from_kept_results(tmp_path: Path, capsys) -> 
     missing[1] = str(tmp_path / "nope.safetensors")
     assert v4_real.main(missing) == 2
     assert "nope.safetensors does not exist" in capsys.readouterr().err
+
+
+def test_frame_scale_and_the_median_aligned_prediction() -> None:
+    """A prediction twice the truth at half resolution has scale 2 and no error once divided by it; invalid ground
+    truth (below 0.5 m, NaN) is not counted."""
+    import numpy as np
+
+    spec = importlib.util.spec_from_file_location("eval_bundled", Path(__file__).resolve().parents[1] / "benchmarks"
+                                                  / "eval_bundled.py")
+    eval_bundled = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(eval_bundled)
+    gt = np.repeat(np.repeat(np.array([[1.0, 2.0], [3.0, 4.0]], np.float32), 2, 0), 2, 1)
+    pred = 2.0 * gt[::2, ::2]
+    assert eval_bundled.frame_scale(pred, gt) == 2.0
+    assert eval_bundled.depth_metrics(pred / 2.0, gt)["abs_rel"] == 0.0
+    gt[0, 0], gt[3, 3] = 0.1, np.nan  # two scored pixels fewer
+    assert eval_bundled.frame_scale(np.full((2, 2), 5.0, np.float32), gt) == 5.0 / np.median(gt[np.isfinite(gt) & (gt >= 0.5)])
+    assert eval_bundled.frame_scale(pred, np.zeros((4, 4), np.float32)) == 1.0
