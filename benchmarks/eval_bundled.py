@@ -10,7 +10,10 @@ in ``--worlds``. The HoloLens scene and the ICL-NUIM living room are never used 
 baselines: every pixel at the median ground-truth depth of its own frame (an oracle scale), and at the median over
 the whole scene. ``--set NAME=W[,W…]`` (repeatable) measures several sets of weights side by side (rows
 "NAME pair", "NAME fusion"; each file's network is read from its metadata); without it, --pair and --fusion (default:
-the bundled files) are the one set.
+the bundled files) are the one set. Beside each row's eight metrics it reports the same metrics after dividing every
+prediction by its own scale (median predicted over median true depth on the scored pixels: what is left is the
+error of the shape) and that scale's median and 10th–90th percentile over the keyframes (``results.json``:
+``model_median_aligned``, ``scale``).
 """
 
 from __future__ import annotations
