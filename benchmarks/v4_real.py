@@ -151,13 +151,13 @@ def main(argv: list[str] | None = None) -> int:
     decision = decide(scenes, reliance, args.fusion.stat().st_size / 1e6)
     md = markdown(decision, reliance)
     print(md)
+    scaled = {s: res for s, res in scenes.items() if all("scale" in r for r in res.values())}  # not in older results
     record = {"weights": {k: _shown(v) for k, v in sets.items()}, "reliance_hololens": reliance,
               "reliance_frames": args.reliance_frames, **decision,
               "scenes": {s: {row: r["model"] for row, r in res.items()} for s, res in scenes.items()},
               "scenes_median_aligned": {s: {row: r["model_median_aligned"] for row, r in res.items()}
-                                        for s, res in scenes.items() if all("scale" in r for r in res.values())},
-              "scale": {s: {row: r["scale"] for row, r in res.items()} for s, res in scenes.items()
-                        if all("scale" in r for r in res.values())}}
+                                        for s, res in scaled.items()},
+              "scale": {s: {row: r["scale"] for row, r in res.items()} for s, res in scaled.items()}}
     write_text_atomic(args.record, json.dumps(record, indent=1) + "\n")
     write_text_atomic(args.out / "decision.md", md + "\n")
     print(f"wrote {args.record} and {args.out / 'decision.md'}")
